@@ -250,3 +250,50 @@ def test_not_an_mcap(tmp_path):
     shutil.copy(__file__, p)
     with pytest.raises(LogError, match="junk.mcap"):
         list(iter_frames(p))
+
+
+def _dumps(x) -> bytes:
+    return json.dumps(x, separators=(",", ":"), allow_nan=False).encode()
+
+
+@pytest.mark.parametrize("decimals", [None, 1, 2, 3, 4])
+def test_jsontext_numbers_are_what_json_writes(decimals):
+    from acoid_jax.io import jsontext
+
+    rng = np.random.default_rng(decimals or 0)
+    if decimals is None:
+        x = np.concatenate([rng.integers(-(10**12), 10**12, 2000), [0, -1, 9, 10, -10, 99]])
+    else:
+        x = rng.normal(0, 1, 6000) * 10.0 ** rng.integers(-4, 7, 6000)
+        x[:6] = [0.0, -0.0, 0.5e-4, -0.4e-4, 1.0, -1.0]
+        x = np.round(x, decimals)
+    assert b"[" + jsontext.join(jsontext.array_1d(x, decimals)) + b"]" == _dumps(x.tolist())
+    m = np.round(rng.normal(0, 50, (7, 3)), 3)
+    assert b"[" + jsontext.join(jsontext.array_2d(m, 3)) + b"]" == _dumps(m.tolist())
+    assert jsontext.join(jsontext.array_1d(np.zeros(0), 2)) == b""
+    assert jsontext.cells(np.array([np.nan]), 2) is None  # callers fall back to json
+    assert jsontext.cells(np.array([1e13]), 2) is None
+    assert jsontext.cells(np.array([1.0]), 5) is None  # repr would write 1e-05
+
+
+@pytest.mark.parametrize("n, with_static", [(0, False), (3, True), (400, True), (50, False)])
+def test_scene_update_json_is_the_encoded_dict(n, with_static):
+    rng = np.random.default_rng(n)
+    xy = rng.normal(0, 200, (n, 2))
+    args = (
+        1_234_500_000_000,
+        xy,
+        rng.uniform(-4, 4, n),
+        rng.uniform(0.1, 12, (n, 3)),
+        rng.uniform(0, 1, (n, 3)),
+        rng.random(n) < 0.3,
+        ["ego0", "ego1"],
+        rng.normal(0, 50, (2, 4)),
+        90.0,
+        80.0,
+        (rng.random(n) < 0.5) if with_static else None,
+    )
+    assert foxglove.scene_update_json(*args) == _dumps(foxglove.scene_update(*args))
+    if n:
+        xy[0, 0] = 1e13  # beyond the exact range: the plain encoder, same bytes
+        assert foxglove.scene_update_json(*args) == _dumps(foxglove.scene_update(*args))

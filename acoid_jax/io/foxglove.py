@@ -8,9 +8,12 @@ array field of a SceneEntity is required, so the builder always emits them (empt
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
+
+from acoid_jax.io import jsontext
 
 
 def _o(props: dict, title: str | None = None) -> dict:
@@ -177,24 +180,127 @@ def scene_update(
     Cubes flagged in ``static[N]`` go to the entity "static", the rest to "moving"; with
     no static cube given, no "static" entity is sent and Foxglove keeps the last one.
     Shapes: xy[N,2], yaw[N], size[N,3], rgb[N,3], poses[V,4]."""
-    # Vectorised rounding, then plain Python lists: this runs for every scene message.
-    px, py = np.round(xy[:, 0], 2).tolist(), np.round(xy[:, 1], 2).tolist()
-    pz = np.round(size[:, 2] / 2, 2).tolist()
-    qz, qw = np.round(np.sin(yaw / 2), 4).tolist(), np.round(np.cos(yaw / 2), 4).tolist()
-    sz = np.round(size, 2).tolist()
-    col = np.round(rgb, 2).tolist()
-    alpha = np.where(seen, 1.0, 0.35).tolist()
+    rows, is_static = _cube_rows(xy, yaw, size, rgb, seen, static)
     cubes = [
         {
             "pose": {
                 "position": {"x": x, "y": y, "z": z},
                 "orientation": {"x": 0.0, "y": 0.0, "z": a, "w": b},
             },
-            "size": {"x": s[0], "y": s[1], "z": s[2]},
-            "color": {"r": c[0], "g": c[1], "b": c[2], "a": al},
+            "size": {"x": sx, "y": sy, "z": sz},
+            "color": {"r": r, "g": g, "b": bl, "a": al},
         }
-        for x, y, z, a, b, s, c, al in zip(px, py, pz, qz, qw, sz, col, alpha, strict=True)
+        for x, y, z, a, b, sx, sy, sz, r, g, bl, al in rows
     ]
+    moving = [c for c, st in zip(cubes, is_static, strict=True) if not st]
+    fixed = [c for c, st in zip(cubes, is_static, strict=True) if st] if is_static.any() else None
+    return _update(ns, moving, fixed, vids, poses, fov_deg, range_m)
+
+
+def scene_update_json(
+    ns: int,
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    size: np.ndarray,
+    rgb: np.ndarray,
+    seen: np.ndarray,
+    vids: list,
+    poses: np.ndarray,
+    fov_deg: float,
+    range_m: float,
+    static: np.ndarray | None = None,
+) -> bytes:
+    """``scene_update`` encoded as compact JSON: the bytes of
+    ``json.dumps(scene_update(...), separators=(",", ":"), allow_nan=False)``, with the
+    cubes, the bulk of the message, written by ``jsontext`` from NumPy arrays instead of
+    ~10 nested dicts each walked by the encoder."""
+    args = (ns, xy, yaw, size, rgb, seen, vids, poses, fov_deg, range_m, static)
+    n = len(xy)
+    sz, col = np.round(size, 2), np.round(rgb, 2)
+    two = np.column_stack(  # the 2-decimal numbers, in cube order minus the quaternion
+        [
+            np.round(xy[:, 0], 2),
+            np.round(xy[:, 1], 2),
+            np.round(size[:, 2] / 2, 2),
+            sz,
+            col,
+            np.where(seen, 1.0, 0.35),
+        ]
+    )
+    four = np.column_stack([np.round(np.sin(yaw / 2), 4), np.round(np.cos(yaw / 2), 4)])
+    c2, c4 = jsontext.cells(two.ravel(), 2), jsontext.cells(four.ravel(), 4)
+    if c2 is None or c4 is None:  # out of the exact range: the plain encoder
+        return _dumps(scene_update(*args))
+    c2, c4 = c2.reshape(n, 10, c2.shape[1]), c4.reshape(n, 2, c4.shape[1])
+    cols = [c2[:, 0], c2[:, 1], c2[:, 2], c4[:, 0], c4[:, 1], *(c2[:, k] for k in range(3, 10))]
+    parts = []
+    for text, c in zip(_CUBE_TEXT, cols, strict=False):
+        parts += [text, c]
+    block = jsontext.rows([*parts, _CUBE_TEXT[-1]], n)
+    is_static = np.zeros(n, dtype=bool) if static is None else np.asarray(static, dtype=bool)
+    texts = {"\x00moving\x00": jsontext.join(block[~is_static])}
+    fixed = None
+    if is_static.any():
+        fixed = ["\x00static\x00"]
+        texts["\x00static\x00"] = jsontext.join(block[is_static])
+    out = _dumps(_update(ns, ["\x00moving\x00"], fixed, vids, poses, fov_deg, range_m))
+    for key, text in texts.items():
+        token = b"[" + json.dumps(key).encode() + b"]"
+        if out.count(token) != 1:  # a vehicle id spelling the placeholder
+            return _dumps(scene_update(*args))
+        out = out.replace(token, b"[" + text + b"]")
+    return out
+
+
+# The constant text around the 12 numbers of one cube (no spaces: see jsontext).
+_CUBE_TEXT = [
+    b'{"pose":{"position":{"x":',
+    b',"y":',
+    b',"z":',
+    b'},"orientation":{"x":0.0,"y":0.0,"z":',
+    b',"w":',
+    b'}},"size":{"x":',
+    b',"y":',
+    b',"z":',
+    b'},"color":{"r":',
+    b',"g":',
+    b',"b":',
+    b',"a":',
+    b"}}",
+]
+
+
+def _dumps(msg: dict) -> bytes:
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _cube_rows(xy, yaw, size, rgb, seen, static) -> tuple[list, np.ndarray]:
+    """Rounded cube values (x, y, z, qz, qw, sx, sy, sz, r, g, b, a) as Python floats."""
+    # Vectorised rounding, then plain Python lists: this runs for every scene message.
+    px, py = np.round(xy[:, 0], 2).tolist(), np.round(xy[:, 1], 2).tolist()
+    pz = np.round(size[:, 2] / 2, 2).tolist()
+    qz, qw = np.round(np.sin(yaw / 2), 4).tolist(), np.round(np.cos(yaw / 2), 4).tolist()
+    sz = np.round(size, 2)
+    col = np.round(rgb, 2)
+    alpha = np.where(seen, 1.0, 0.35).tolist()
+    rows = list(
+        zip(
+            px,
+            py,
+            pz,
+            qz,
+            qw,
+            *(sz[:, k].tolist() for k in range(3)),
+            *(col[:, k].tolist() for k in range(3)),
+            alpha,
+            strict=True,
+        )
+    )
+    is_static = np.zeros(len(rows), dtype=bool) if static is None else np.asarray(static)
+    return rows, is_static
+
+
+def _update(ns, moving: list, fixed: list | None, vids, poses, fov_deg, range_m) -> dict:
     arrows, texts, lines = [], [], []
     half = math.radians(min(fov_deg, 359.0)) / 2
     for vid, (x, y, _z, h) in zip(vids, poses.tolist(), strict=True):
@@ -240,13 +346,8 @@ def scene_update(
                 "indices": [],
             }
         )
-    is_static = np.zeros(len(cubes), dtype=bool) if static is None else np.asarray(static)
-    ents = [
-        entity(ns, "moving", cubes=[c for c, st in zip(cubes, is_static, strict=True) if not st])
-    ]
-    if is_static.any():
-        ents.append(
-            entity(ns, "static", cubes=[c for c, st in zip(cubes, is_static, strict=True) if st])
-        )
+    ents = [entity(ns, "moving", cubes=moving)]
+    if fixed is not None:
+        ents.append(entity(ns, "static", cubes=fixed))
     ents.append(entity(ns, "equipped", arrows=arrows, texts=texts, lines=lines))
     return {"deletions": [], "entities": ents}

@@ -60,8 +60,10 @@ class LogWriter:
             self._channels[topic] = cid
         return cid
 
-    def write(self, topic: str, ns: int, msg: dict) -> None:
-        self._w.add_message(self._channel(topic), log_time=ns, publish_time=ns, data=encode(msg))
+    def write(self, topic: str, ns: int, msg: dict | bytes) -> None:
+        """One message: a dict, or bytes already encoded exactly as ``encode`` would."""
+        data = msg if isinstance(msg, bytes) else encode(msg)
+        self._w.add_message(self._channel(topic), log_time=ns, publish_time=ns, data=data)
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def write_metadata(self, ns: int, meta: dict) -> None:

@@ -16,8 +16,9 @@ import time as _time
 
 import numpy as np
 
-from acoid_jax.io import foxglove
+from acoid_jax.io import foxglove, jsontext
 from acoid_jax.io.schemas import LOG_FORMAT, LOG_VERSION, detections_topic, encode_f16, encode_f32
+from acoid_jax.io.writer import encode
 from acoid_jax.sim import network, perception
 from acoid_jax.sim.agents import Agents
 from acoid_jax.sim.appearance import AppearanceConfig, AppearanceTable
@@ -223,8 +224,10 @@ def run_scenario(
                     yaw=np.concatenate([static.yaw, yaw]),
                     size=np.concatenate([static.size, size]),
                 )
-                row = {a: s_n + i for i, a in enumerate(names)}
-                present = [v for v in vids if v in row]
+                where = np.full(agents.next, -1, dtype=np.int64)  # object id -> scene row
+                where[oid] = s_n + np.arange(len(oid))
+                row = {v: int(where[o]) for v in vids if (o := agents.oid.get(v)) is not None}
+                present = [v for v in vids if row.get(v, -1) >= 0]
                 poses = np.array(
                     [[*scene.xy[row[v]], 0.0, scene.yaw[row[v]]] for v in present]
                 ).reshape(-1, 4)
@@ -242,18 +245,11 @@ def run_scenario(
                     rng,
                 )
                 timing["sense_s"] += clock() - t1
-                for v, d, t in zip(present, dets, new_tr, strict=True):
+                for v, t in zip(present, new_tr, strict=True):
                     trackers[v] = t
-                    writer.write(detections_topic(v), ns, _detections_msg(st, v, d))
-                writer.write(
-                    "/ground_truth/objects",
-                    ns,
-                    {
-                        **st,
-                        "object_id": oid.tolist(),
-                        "pose": encode_f32(np.column_stack([xy, size[:, 2] / 2, yaw])),
-                    },
-                )
+                for v, m in zip(present, _detections_json(st, present, dets), strict=True):
+                    writer.write(detections_topic(v), ns, m)
+                writer.write("/ground_truth/objects", ns, _objects_json(st, oid, xy, yaw, size))
                 stats.add_frame(present, poses, dets)
                 if scene_every and k % scene_every == 0:
                     full = k % (scene_every * 10) == 0  # static objects every 10th scene
@@ -360,9 +356,77 @@ def _detections_msg(st: dict, vid: str, d) -> dict:
     }
 
 
+def _detections_json(st: dict, vids: list, dets: list) -> list[bytes]:
+    """``encode(_detections_msg(st, v, d))`` for every vehicle of a frame, the numbers of
+    all of them formatted at once by ``jsontext`` (NumPy's per-call overhead and Python's
+    per-number repr both stay out of the per-vehicle loop)."""
+    if not dets:
+        return []
+    n = sum(len(d.object_id) for d in dets)
+    ints = np.column_stack(
+        [np.concatenate([getattr(d, f) for d in dets]) for f in ("track_id", "object_id", "cls")]
+    )
+    f3 = np.column_stack(
+        [np.concatenate([d.pos for d in dets]), np.concatenate([d.size for d in dets])]
+    )
+    yaw = np.round(np.concatenate([d.yaw for d in dets]).astype(np.float64), 4)
+    ci = jsontext.cells(ints.ravel())
+    c3 = jsontext.cells(np.round(f3.astype(np.float64), 3).ravel(), 3)
+    c4 = jsontext.cells(yaw, 4)
+    if ci is None or c3 is None or c4 is None:  # out of the exact range: the plain encoder
+        return [encode(_detections_msg(st, v, d)) for v, d in zip(vids, dets, strict=True)]
+    ci, c3 = ci.reshape(n, 3, ci.shape[1]), c3.reshape(n, 6, c3.shape[1])
+    blocks = [
+        *(jsontext.rows([ci[:, k]], n) for k in range(3)),
+        *(
+            jsontext.rows([b"[", c3[:, k], b",", c3[:, k + 1], b",", c3[:, k + 2], b"]"], n)
+            for k in (0, 3)
+        ),
+        jsontext.rows([c4], n),
+    ]
+    head = encode(st)[:-1]
+    bounds = np.cumsum([0] + [len(d.object_id) for d in dets]).tolist()
+    out = []
+    for i, (v, d) in enumerate(zip(vids, dets, strict=True)):
+        a, b = bounds[i], bounds[i + 1]
+        f = [jsontext.join(blk[a:b]) for blk in blocks]
+        out.append(
+            b"".join(
+                [
+                    head,
+                    b',"vehicle":',
+                    json.dumps(v).encode(),
+                    b',"track_id":[',
+                    f[0],
+                    b'],"object_id":[',
+                    f[1],
+                    b'],"cls":[',
+                    f[2],
+                    b'],"pos":[',
+                    f[3],
+                    b'],"size":[',
+                    f[4],
+                    b'],"yaw":[',
+                    f[5],
+                    b'],"appearance":"',
+                    encode_f16(d.appearance).encode(),
+                    b'"}',
+                ]
+            )
+        )
+    return out
+
+
+def _objects_json(st: dict, oid, xy, yaw, size) -> bytes:
+    """The /ground_truth/objects message, encoded (its id list by ``jsontext``)."""
+    pose = encode_f32(np.column_stack([xy, size[:, 2] / 2, yaw]))
+    ids = jsontext.join(jsontext.array_1d(oid))
+    return b"".join([encode(st)[:-1], b',"object_id":[', ids, b'],"pose":"', pose.encode(), b'"}'])
+
+
 def _scene(
     ns, scene: Scene, s_n: int, table, dets, poses, present, sensor, with_static: bool
-) -> dict:
+) -> bytes:
     """The Foxglove SceneUpdate: moving objects within sensor range + 20 m of some
     connected vehicle (the rest is not drawn, to keep the log small), the vehicles, and,
     when ``with_static``, the static objects as a separate entity that Foxglove keeps
@@ -374,7 +438,7 @@ def _scene(
         near = np.zeros(0, dtype=np.int64)
     near = near[near >= s_n] if not with_static else near
     seen = np.isin(scene.oid[near], np.concatenate([d.object_id for d in dets] + [[]]))
-    return foxglove.scene_update(
+    return foxglove.scene_update_json(
         ns,
         scene.xy[near],
         scene.yaw[near],

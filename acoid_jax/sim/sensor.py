@@ -17,6 +17,7 @@ dimension.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -160,68 +161,106 @@ def visibility_batch(
     quantised to the levels 0, 1.6, 2.2, 3 m) and the bin is inside the FOV; the visible
     fraction of its bins must reach ``min_visible``. All sensors are processed as one
     flat set of (sensor, object) pairs P: NumPy's per-call overhead, not arithmetic,
-    dominates at these sizes.
+    dominates at these sizes. The cheap steps (distance, vehicle-frame position, a
+    half-plane cull) run on the dense [V, N] grid; the transcendental ones only on the
+    pairs that survive them.
     """
     n_v = len(poses)
     reach = cfg.range_m + 8.0  # boxes just beyond range may still occlude
-    d2 = np.sum((scene.xy[None] - poses[:, None, :2]) ** 2, axis=2)  # [V,N]
+    dx = scene.xy[:, 0][None] - poses[:, 0:1]  # [V,N]
+    dy = scene.xy[:, 1][None] - poses[:, 1:2]
+    d2 = dx * dx + dy * dy
+    c, s_ = np.cos(poses[:, 3:4]), np.sin(poses[:, 3:4])
+    lx = c * dx + s_ * dy  # vehicle frame
+    ly = -s_ * dx + c * dy
     near_mask = d2 <= reach * reach
+    half_fov = np.radians(min(cfg.fov_deg, 360.0)) / 2.0
+    narrow = cfg.fov_deg < 360.0
+    if narrow:
+        rad_o = 0.5 * np.hypot(scene.size[:, 0], scene.size[:, 1])  # bounding circle
+        if cfg.fov_deg <= 170.0:
+            # Conservative pre-cull: a bounding circle entirely (by 1 cm) behind the sensor
+            # or beyond one edge of the FOV wedge fails the exact test below as well.
+            ch, sh = np.cos(half_fov), np.sin(half_fov)
+            lim = rad_o[None] + 0.01
+            near_mask &= (lx >= -lim) & (np.abs(ly) * ch - lx * sh <= lim)
     near_mask[np.arange(n_v), egos] = False
     vi, oi = np.nonzero(near_mask)  # pairs, sorted by sensor
-    c, s_ = np.cos(poses[vi, 3]), np.sin(poses[vi, 3])
-    d = scene.xy[oi] - poses[vi, :2]
-    local = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], axis=1)
-    dist = np.sqrt(d2[vi, oi])
-    centre_ang = np.arctan2(local[:, 1], local[:, 0])
-    half_fov = np.radians(min(cfg.fov_deg, 360.0)) / 2.0
-    if cfg.fov_deg < 360.0:  # cheap cull by the bounding circle before any corner math
-        rad = 0.5 * np.hypot(scene.size[oi, 0], scene.size[oi, 1])
-        pad = np.arcsin(np.clip(rad / np.maximum(dist, 1e-9), 0.0, 1.0))
+    flat = vi * d2.shape[1] + oi
+    lx, ly = lx.ravel()[flat], ly.ravel()[flat]
+    dist = np.sqrt(d2.ravel()[flat])
+    centre_ang = np.arctan2(ly, lx)
+    if narrow:  # exact cull by the bounding circle before any corner math
+        pad = np.arcsin(np.clip(rad_o[oi] / np.maximum(dist, 1e-9), 0.0, 1.0))
         view = np.flatnonzero(np.abs(centre_ang) - pad <= half_fov)
-        vi, oi, local, dist, centre_ang = (
+        vi, oi, lx, ly, dist, centre_ang = (
             vi[view],
             oi[view],
-            local[view],
+            lx[view],
+            ly[view],
             dist[view],
             centre_ang[view],
         )
     lyaw = wrap(scene.yaw[oi] - poses[vi, 3])
     size = scene.size[oi]
-    corners = box_corners(local, lyaw, size)  # [P,4,2]
-    off = wrap(np.arctan2(corners[..., 1], corners[..., 0]) - centre_ang[:, None])
-    lo = centre_ang + off.min(axis=1)
-    hi = centre_ang + off.max(axis=1)
-    near = np.minimum(np.sqrt(np.min(np.sum(corners**2, axis=2), axis=1)), dist)
+    # Corners as [4, P] (same arithmetic as box_corners), reduced over the corner axis.
+    cx = _SX[:, None] * (size[:, 0] / 2.0)
+    cy = _SY[:, None] * (size[:, 1] / 2.0)
+    cc, sc = np.cos(lyaw), np.sin(lyaw)
+    kx = lx + cc * cx - sc * cy
+    ky = ly + sc * cx + cc * cy
+    off = wrap(np.arctan2(ky, kx) - centre_ang)
+    lo = centre_ang + off.min(axis=0)
+    hi = centre_ang + off.max(axis=0)
+    near = np.minimum(np.sqrt((kx * kx + ky * ky).min(axis=0)), dist)
     res = np.radians(cfg.angular_res_deg)
     n_bins = int(np.ceil(2 * np.pi / res))
     b_lo = np.floor((lo + np.pi) / res).astype(np.int64)
     width = np.maximum(np.floor((hi + np.pi) / res).astype(np.int64) - b_lo + 1, 1)
-    owner = np.repeat(np.arange(len(vi)), width)  # one row per (pair, bin)
+    n_p = len(vi)
+    owner = np.repeat(np.arange(n_p), width)  # one row per (pair, bin)
     start = np.cumsum(width) - width
-    bins = (b_lo[owner] + np.arange(len(owner)) - start[owner]) % n_bins
-    key = vi[owner] * n_bins + bins  # each sensor has its own buffer
+    bins = ((b_lo - start)[owner] + np.arange(len(owner))) % n_bins
+    key = (vi * n_bins)[owner] + bins  # each sensor has its own buffer
     h = size[:, 2]
     z = near[owner]
-    depth = np.full((len(_HEIGHT_LEVELS), n_v * n_bins), np.inf)
-    for lvl, th in enumerate(_HEIGHT_LEVELS):
-        tall = h[owner] >= th
-        np.minimum.at(depth[lvl], key[tall], z[tall])
     need = np.searchsorted(_HEIGHT_LEVELS, cfg.occluder_height_ratio * h, side="right") - 1
-    ok = depth[need[owner], key] >= z  # nothing nearer (and tall enough) covers the bin
-    if cfg.fov_deg < 360.0:
-        ok &= np.abs(wrap((bins + 0.5) * res - np.pi)) <= half_fov + 1e-9
-    vis = np.bincount(owner, weights=ok, minlength=len(vi)) / width
+    levels = np.unique(need)  # only the height levels some target asks for
+    depth = np.full((len(levels), n_v * n_bins), np.inf)
+    for j, lvl in enumerate(levels.tolist()):
+        th = _HEIGHT_LEVELS[lvl]
+        if th <= 0.0 and h.min() >= th:
+            np.minimum.at(depth[j], key, z)
+        else:
+            tall = (h >= th)[owner]
+            np.minimum.at(depth[j], key[tall], z[tall])
+    lvl_row = np.searchsorted(levels, need)
+    ok = depth.ravel()[(lvl_row * (n_v * n_bins))[owner] + key] >= z  # nothing nearer covers it
+    if narrow:
+        ok &= _fov_bins(n_bins, res, half_fov)[bins]
+    vis = np.bincount(owner, weights=ok, minlength=n_p) / width
 
     keep = np.flatnonzero(
         (vis >= cfg.min_visible) & (dist <= cfg.range_m) & (dist >= cfg.min_range_m)
     )
     sel = keep[np.lexsort((dist[keep], vi[keep]))]  # by sensor, then nearest first
-    bounds = np.searchsorted(vi[sel], np.arange(n_v + 1))
+    bounds = np.searchsorted(vi[sel], np.arange(n_v + 1)).tolist()
+    local = np.column_stack([lx, ly])
     out = []
     for v in range(n_v):
         p = sel[bounds[v] : bounds[v + 1]]
         out.append(Visible(oi[p], local[p], lyaw[p], dist[p], vis[p]))
     return out
+
+
+_SX = np.array([1.0, 1.0, -1.0, -1.0])
+_SY = np.array([1.0, -1.0, -1.0, 1.0])
+
+
+@functools.lru_cache(maxsize=8)
+def _fov_bins(n_bins: int, res: float, half_fov: float) -> np.ndarray:
+    """bool[n_bins]: depth-buffer bins whose centre is inside the FOV."""
+    return np.abs(wrap((np.arange(n_bins) + 0.5) * res - np.pi)) <= half_fov + 1e-9
 
 
 class TrackerState(NamedTuple):
