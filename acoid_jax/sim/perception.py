@@ -57,23 +57,32 @@ def sense_all(
     occluded = np.concatenate([1.0 - allv.visible[keep], rng.uniform(0.0, 0.5, len(fcls))])
     look = app.observe(table, all_oid, all_cls, theta, dist, occluded, rng)
 
+    # Group the rows by vehicle, real detections first, false positives last (both already
+    # in order, so a stable sort keeps it), then hand out contiguous slices.
     n_real = len(oid)
+    by = np.concatenate([owner, f_owner])
+    perm = np.lexsort((np.arange(len(by)) >= n_real, by))
+    bounds = np.searchsorted(by[perm], np.arange(n_v + 1)).tolist()
+    n_fp = np.bincount(f_owner, minlength=n_v).tolist()
+    g_oid, g_cls = all_oid[perm], all_cls[perm]
+    g_pos = np.concatenate([pos, fpos]).astype(np.float32)[perm]
+    g_size = np.concatenate([size, fsize]).astype(np.float32)[perm]
+    g_yaw = np.concatenate([yaw, fyaw]).astype(np.float32)[perm]
+    g_look = look[perm]
     out, new_trackers = [], []
     for v in range(n_v):
-        r = np.flatnonzero(owner == v)
-        f = np.flatnonzero(f_owner == v)
-        rows = np.concatenate([r, n_real + f])
-        tid, st = assign_tracks(trackers[v], oid[r], len(f), frame, cfg, rng)
+        a, b = bounds[v], bounds[v + 1]
+        tid, st = assign_tracks(trackers[v], g_oid[a : b - n_fp[v]], n_fp[v], frame, cfg, rng)
         new_trackers.append(st)
         out.append(
             Detections(
                 track_id=tid,
-                object_id=all_oid[rows],
-                cls=all_cls[rows],
-                pos=np.concatenate([pos[r], fpos[f]]).astype(np.float32),
-                size=np.concatenate([size[r], fsize[f]]).astype(np.float32),
-                yaw=np.concatenate([yaw[r], fyaw[f]]).astype(np.float32),
-                appearance=look[rows],
+                object_id=g_oid[a:b],
+                cls=g_cls[a:b],
+                pos=g_pos[a:b],
+                size=g_size[a:b],
+                yaw=g_yaw[a:b],
+                appearance=g_look[a:b],
             )
         )
     return out, new_trackers

@@ -41,25 +41,30 @@ class RunStats:
     def add_frame(self, vids: list, poses: np.ndarray, dets: list) -> None:
         """vids[V], poses[V,4], dets[V] Detections of one frame."""
         self.frames += 1
-        sets = []
-        for vid, pose, d in zip(vids, poses, dets, strict=True):
-            n = len(d.object_id)
-            real = d.object_id[d.object_id >= 0]
+        n_v = len(vids)
+        ns = [len(d.object_id) for d in dets]
+        reals = [d.object_id[d.object_id >= 0] for d in dets]
+        near = (np.hypot(*(poses[:, :2] - self.focus).T) <= self.near_focus).tolist()
+        for vid, n, real, is_near in zip(vids, ns, reals, near, strict=True):
             self.detections += n
             self.false_positives += n - len(real)
-            self.detected.update(real.tolist())
             self.counts.append(n)
-            if np.hypot(*(pose[:2] - self.focus)) <= self.near_focus:
+            if is_near:
                 self.counts_near.append(n)
             h = self._hist.setdefault(vid, deque(maxlen=self.window))
             h.append(n)
             if len(h) == self.window:
                 self.window_nodes.append(sum(h))
-            sets.append(set(real.tolist()))
-        if len(vids) > 1:
-            i, j = np.triu_indices(len(vids), k=1)
+        allreal = np.concatenate(reals) if reals else np.zeros(0, dtype=np.int64)
+        self.detected.update(allreal.tolist())
+        if n_v > 1:
+            i, j = np.triu_indices(n_v, k=1)
             close = np.hypot(*(poses[i, :2] - poses[j, :2]).T) <= self.comm_range
-            common = np.array([bool(sets[a] & sets[b]) for a, b in zip(i, j, strict=True)])
+            # Which vehicle pairs share a detected object: a vehicle x object incidence.
+            u, inv = np.unique(allreal, return_inverse=True)
+            seen = np.zeros((n_v, len(u)), dtype=np.int32)
+            seen[np.repeat(np.arange(n_v), [len(r) for r in reals]), inv] = 1
+            common = (seen @ seen.T)[i, j] > 0
             self.covisible_pairs_any += int(common.sum())
             self.pairs_in_range += int(close.sum())
             self.covisible_pairs += int((common & close).sum())
