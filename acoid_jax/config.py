@@ -61,6 +61,7 @@ class ModelConfig:
     pool_ratio: float = 0.2  # ASAP pooling ratio
     activation: str = _choice("relu", "relu", "gelu", "elu", "leaky_relu", "tanh")
     normalize: bool = True  # L2-normalise m and z (delta_n = 1.4 ~ sqrt 2 implies it)
+    distance_scale: float = 5.0  # metres per unit of the spatial edge attribute e_ij
 
 
 @dataclass(frozen=True)

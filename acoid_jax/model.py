@@ -273,14 +273,17 @@ def embed(params: Params, g: graph_lib.STGraph, cfg: Any) -> tuple[Array, Array,
     """Node embeddings m, graph embedding z and semantic weights beta of one graph.
 
     g: STGraph with feat [T, O, F], pos [T, O, 3], mask [T, O]
-    cfg: ModelConfig-like (heads, pool_ratio, activation, normalize are read)
+    cfg: ModelConfig-like (heads, pool_ratio, activation, normalize, distance_scale)
     returns: m [T, O, D] (zeros on padded cells), z [D], beta [2] = (spat, temp)
     """
     act = nn.activation(cfg.activation)
     node_mask = g.mask
     s_mask, t_mask = graph_lib.spatial_mask(g), graph_lib.temporal_mask(g)
     inc = jnp.stack([jnp.any(s_mask, axis=-1), jnp.any(t_mask, axis=-1).T])  # [2, T, O]
-    edges = (graph_lib.spatial_attr(g), s_mask, graph_lib.temporal_attr(g), t_mask, inc, node_mask)
+    # Distances in metres would swamp the features (e_ij w_e is ~10x a feature at 50 m):
+    # the attribute is d_ij / distance_scale.
+    s_attr = graph_lib.spatial_attr(g) / cfg.distance_scale
+    edges = (s_attr, s_mask, graph_lib.temporal_attr(g), t_mask, inc, node_mask)
     # Zero padded features first: garbage (even NaN) times a zero weight is still NaN.
     x = jnp.where(node_mask[..., None], g.feat, 0.0)
     w_proj = params["proj"]["w"]  # Eq. 1, h = W_v v: folded into the first layer

@@ -1,10 +1,11 @@
-"""``python -m benchmarks [--quick] [--only NAME ...] [--skip NAME ...] [--out DIR]``
+"""``python -m benchmarks [--full] [--only NAME ...] [--skip NAME ...] [--out DIR]``
 
 Runs every benchmark, each in its own process (a fresh XLA client, no cross-talk
 between torch's and XLA's thread pools beyond what each benchmark does itself), one
-after the other, and prints a summary with the wall time of each. ``--quick`` (under
-10 minutes on a 2-core machine) uses each benchmark's quick mode and writes to
-benchmarks/results/quick/ so the full results under benchmarks/results/ stay as they are.
+after the other, and prints a summary with the wall time of each. By default each
+benchmark runs in its quick mode (the whole suite in under 10 minutes on a 2-core
+machine) and writes to benchmarks/results/quick/; ``--full`` runs the full modes (more
+batches, sizes and repetitions; about 40 minutes) into benchmarks/results/.
 peer_pyg is skipped with a message when torch / torch_geometric do not import (the
 ``bench`` extra), sim_throughput when libsumo does not.
 """
@@ -47,6 +48,20 @@ def _jobs(quick: bool, out: Path) -> dict[str, tuple[list[str], tuple[str, ...]]
             ],
             (),
         ),
+        "train_throughput": (
+            [
+                "benchmarks/train_throughput.py",
+                *(
+                    ["--sizes", "paper", "--batches", "64", "256", "--min-time", "0.5"]
+                    + ["--profile-batch", "64"]
+                    if quick
+                    else []
+                ),
+                "--out",
+                str(out / "train_throughput.json"),
+            ],
+            (),
+        ),
         "sweep_throughput": (
             ["benchmarks/sweep_throughput.py", *q, "--out", str(out / "sweep_throughput.json")],
             (),
@@ -60,14 +75,16 @@ def _jobs(quick: bool, out: Path) -> dict[str, tuple[list[str], tuple[str, ...]]
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[1])
-    ap.add_argument("--quick", action="store_true", help="every benchmark's quick mode")
+    ap.add_argument("--full", action="store_true", help="every benchmark's full mode (~40 min)")
+    ap.add_argument("--quick", action="store_true", help="the default (kept for old scripts)")
     ap.add_argument("--only", nargs="+", default=None, help="run only these")
     ap.add_argument("--skip", nargs="+", default=[], help="leave these out")
     ap.add_argument("--out", default=None, help="results folder")
     args = ap.parse_args(argv)
-    out = Path(args.out) if args.out else (RESULTS / "quick" if args.quick else RESULTS)
+    quick = not args.full
+    out = Path(args.out) if args.out else (RESULTS / "quick" if quick else RESULTS)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _jobs(args.quick, out)
+    jobs = _jobs(quick, out)
     unknown = set(args.only or []) | set(args.skip)
     unknown -= set(jobs)
     if unknown:
@@ -92,11 +109,11 @@ def main(argv=None) -> int:
         )
         summary.append(dict(name=name, status="ok" if rc == 0 else "failed", rc=rc, wall_s=wall))
     total = time.perf_counter() - t_all
-    print(f"\nsuite {'(quick) ' if args.quick else ''}finished in {total:.0f} s")
+    print(f"\nsuite {'(quick) ' if quick else '(full) '}finished in {total:.0f} s")
     for s in summary:
         print(f"  {s['name']:18s} {s['status']:8s} {s.get('wall_s', 0):6.0f} s")
     (out / "suite.json").write_text(
-        json.dumps(dict(quick=args.quick, total_s=total, jobs=summary), indent=1) + "\n"
+        json.dumps(dict(quick=quick, total_s=total, jobs=summary), indent=1) + "\n"
     )
     return 0 if all(s["status"] != "failed" for s in summary) else 1
 

@@ -77,8 +77,10 @@ def _require_torch():
 # Graphs: the padded grid -> PyG's node list and edge index (host side, NumPy).
 
 
-def to_pyg(g: graph_lib.STGraph) -> dict:
+def to_pyg(g: graph_lib.STGraph, distance_scale: float = ModelConfig.distance_scale) -> dict:
     """A batch of grid graphs [B, T, O, ...] as one PyG-style disjoint union.
+
+    The spatial edge attribute is the distance over `distance_scale`, as model.embed's.
 
     returns dict of torch tensors: x [N, F], batch [N], cell [N] (flat index into
     B*T*O), edge_index/edge_attr per edge type ([2, E] src -> dst, [E, 1]), num_graphs.
@@ -95,7 +97,7 @@ def to_pyg(g: graph_lib.STGraph) -> dict:
     eye_o, eye_t = np.eye(o, dtype=bool), np.eye(t, dtype=bool)
     # spatial (b, t, i) <- (b, t, j)
     sb, st, si, sj = np.nonzero(mask[:, :, :, None] & mask[:, :, None, :] & ~eye_o)
-    s_attr = np.linalg.norm(pos[sb, st, si] - pos[sb, st, sj], axis=-1)
+    s_attr = np.linalg.norm(pos[sb, st, si] - pos[sb, st, sj], axis=-1) / distance_scale
     # temporal (b, i, o) <- (b, j, o)
     mt = mask.transpose(0, 2, 1)  # [B, O, T]
     tb, to_, ti, tj = np.nonzero(mt[:, :, :, None] & mt[:, :, None, :] & ~eye_t)

@@ -26,16 +26,23 @@ METRICS = ("precision", "recall", "f1", "bis")
 
 @dataclasses.dataclass(frozen=True)
 class Sizes:
-    """Compute knobs of one experiment (defaults fit a 2-core CPU; see experiments/README)."""
+    """Compute knobs of one experiment.
 
-    seconds: float = 60.0  # simulated seconds per run
-    train_runs: int = 4  # simulation runs (seeds) for training; +1 val, +1 test
-    steps: int = 1500  # our model's training steps
-    baseline_steps: int = 1500
-    batch: int = 32
-    width: int = 128  # our model's width (paper: 128)
-    layers: int = 3
-    in_proj: int = 256
+    The defaults are what fits issue 6's budget (the full Table I, 4 scenarios x 5
+    methods x 3 seeds, within 2 h on a 2-core CPU): 30-s runs, 2 training runs, 300
+    steps for every method, width 64, 2 layers. The paper's sizes stay reachable by
+    flags (e.g. --seconds 300 --train-runs 8 --steps 20000 --width 128 --layers 3
+    --in-proj 256).
+    """
+
+    seconds: float = 30.0  # simulated seconds per run
+    train_runs: int = 2  # simulation runs (seeds) for training; +1 val, +1 test
+    steps: int = 300  # our model's training steps
+    baseline_steps: int = 300  # every baseline's training steps (the same budget)
+    batch: int = 16
+    width: int = 64  # our model's width (paper: 128)
+    layers: int = 2  # (paper: 3)
+    in_proj: int = 64  # (paper: 256)
     lr: float = 1e-3
     baseline_lr: float = 1e-3
     window: int = 5
@@ -44,6 +51,25 @@ class Sizes:
 QUICK = Sizes(
     seconds=10.0, train_runs=1, steps=20, baseline_steps=20, batch=8, width=32, layers=1, in_proj=32
 )
+
+
+def add_size_flags(parser) -> None:
+    """--seconds, --train-runs, --steps, ... : one flag per Sizes field (None = default)."""
+    for f in dataclasses.fields(Sizes):
+        parser.add_argument(
+            f"--{f.name.replace('_', '-')}",
+            type={"int": int, "float": float}[str(f.type)],
+            default=None,
+            help=f"override Sizes.{f.name}",
+        )
+
+
+def sizes_from(args) -> Sizes:
+    """Sizes (QUICK with --quick) with the size flags given on the command line applied."""
+    base = QUICK if args.quick else Sizes()
+    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(Sizes)}
+    kw = {k: type(getattr(base, k))(v) for k, v in kw.items() if v is not None}
+    return dataclasses.replace(base, **kw)
 
 
 def scenario_config(

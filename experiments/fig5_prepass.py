@@ -65,8 +65,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", default="data/experiments")
     p.add_argument("--out", default=str(C.RESULTS))
+    C.add_size_flags(p)
     args = p.parse_args(argv)
-    sizes = C.QUICK if args.quick else C.Sizes()
+    sizes = C.sizes_from(args)
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "fig5_prepass-quick" if args.quick else "fig5_prepass"

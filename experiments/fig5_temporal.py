@@ -30,8 +30,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", default="data/experiments")
     p.add_argument("--out", default=str(C.RESULTS))
+    C.add_size_flags(p)
     args = p.parse_args(argv)
-    base = C.QUICK if args.quick else C.Sizes()
+    base = C.sizes_from(args)
     windows = [
         int(t) for t in (args.windows or ("1,3" if args.quick else "1,2,3,4,5,6,7,8")).split(",")
     ]

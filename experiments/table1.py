@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -36,24 +35,8 @@ def parse(argv):
     p.add_argument("--work", default="data/experiments", help="logs, datasets and runs")
     p.add_argument("--out", default=str(C.RESULTS))
     p.add_argument("--tag", default=None, help="output name (default table1 / table1-quick)")
-    for f in dataclasses.fields(C.Sizes):
-        p.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type={"int": int, "float": float}[str(f.type)],
-            default=None,
-            help=f"override Sizes.{f.name}",
-        )
+    C.add_size_flags(p)
     return p.parse_args(argv)
-
-
-def sizes_from(args) -> C.Sizes:
-    base = C.QUICK if args.quick else C.Sizes()
-    kw = {}
-    for f in dataclasses.fields(C.Sizes):
-        v = getattr(args, f.name)
-        if v is not None:
-            kw[f.name] = type(getattr(base, f.name))(v)
-    return dataclasses.replace(base, **kw)
 
 
 def markdown(rows: list[dict], floors: dict, scenarios, methods, note: str) -> str:
@@ -92,7 +75,7 @@ def write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0) ->
 
 def main(argv=None) -> int:
     args = parse(argv)
-    sizes = sizes_from(args)
+    sizes = C.sizes_from(args)
     scenarios = args.scenarios.split(",")
     methods = args.methods.split(",")
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]

@@ -238,7 +238,7 @@ def dense_embed(params, g: STGraph, cfg):
     eye = np.eye(t * o, dtype=bool)
     spat = both & (tt[:, None] == tt[None, :])
     temp = both & (oo[:, None] == oo[None, :])
-    s_attr = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1)
+    s_attr = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1) / cfg.distance_scale
     t_attr = (tt[None, :] - tt[:, None]).astype(np.float64)  # t_j - t_i
     x = np.where(valid[:, None], np.asarray(g.feat, np.float64).reshape(t * o, -1), 0.0)
     x = _lin(p["proj"], x)
@@ -300,3 +300,21 @@ def test_edge_attention_matches_dense_layer(params):
     ref_t = dense_attention(pn["temp"], xn, both & (oo[:, None] == oo[None, :]), t_attr, CFG.heads)
     np.testing.assert_allclose(np.asarray(hs).reshape(T * O, -1), ref_s, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(ht).reshape(T * O, -1), ref_t, rtol=1e-4, atol=1e-4)
+
+
+def test_distance_scale_divides_the_spatial_attribute(params):
+    """Positions x s with distance_scale x s embed exactly as the unscaled graph."""
+    import dataclasses
+
+    g = random_graph(11)
+    far = g._replace(pos=g.pos * 8.0)
+    cfg8 = dataclasses.replace(CFG, distance_scale=CFG.distance_scale * 8.0)
+    fn = jax.jit(embed, static_argnums=2)
+    m, z, beta = fn(params, g, CFG)
+    m8, z8, beta8 = fn(params, far, cfg8)
+    np.testing.assert_allclose(m8, m, atol=1e-5)
+    np.testing.assert_allclose(z8, z, atol=1e-5)
+    np.testing.assert_allclose(beta8, beta, atol=1e-6)
+    # and the scale matters: the same far graph at the default scale embeds differently
+    m_far, _, _ = fn(params, far, CFG)
+    assert not np.allclose(m_far, m, atol=1e-3)

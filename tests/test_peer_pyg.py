@@ -40,7 +40,7 @@ def test_edge_index_conversion():
     b, t, o = mask.shape
     pos = np.arange(b * t * o * 3, dtype=np.float32).reshape(b, t, o, 3)
     g = STGraph(np.ones((b, t, o, 2), np.float32), pos, mask, np.zeros((b, t, o), np.int32))
-    d = peer_pyg.to_pyg(g)
+    d = peer_pyg.to_pyg(g, distance_scale=2.0)
     n = int(mask.sum())
     assert d["x"].shape == (n, 2)
     cells = d["cell"].numpy()
@@ -52,7 +52,7 @@ def test_edge_index_conversion():
     assert t_ei.shape[1] == 6
     flat_pos = pos.reshape(-1, 3)[cells]
     src, dst = s_ei
-    dist = np.linalg.norm(flat_pos[dst] - flat_pos[src], axis=-1)
+    dist = np.linalg.norm(flat_pos[dst] - flat_pos[src], axis=-1) / 2.0
     np.testing.assert_allclose(d["edge_attr"][peer_pyg.SPAT].numpy()[:, 0], dist, rtol=1e-6)
     tt = (cells // o) % t
     src, dst = t_ei

@@ -30,6 +30,11 @@ TINY = [
     "1000",
     "--train.checkpoint_every",
     "1000",
+    # The synthetic street is geometry-rich and noise-free in position: there raw metres
+    # learn faster (loss x0.58 in 200 steps vs x0.69 at the 5 m default; accuracy 0.91
+    # vs 0.82), unlike the SUMO scenes the default was chosen on (docs/model.md).
+    "--model.distance_scale",
+    "1",
 ]
 
 
