@@ -134,6 +134,9 @@ def load_checkpoint(path) -> tuple[Any, config_lib.Config, dict]:
     try:
         cfg = config_lib.from_dict(meta["config"])
         feat_dim = int(meta["feat_dim"])
+        if "distance_scale" not in meta["config"].get("model", {}):
+            # Written before the option existed: that model saw distances in metres.
+            cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, distance_scale=1.0))
     except (KeyError, TypeError, ValueError) as err:
         raise ckpt_lib.CheckpointError(
             f"checkpoint {path} has unusable metadata (config/feat_dim): {err}"

@@ -59,6 +59,17 @@ def test_load_checkpoint_ignores_opt_state_and_reads_model_config(setup):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
 
 
+def test_checkpoint_from_before_distance_scale_reads_metres(setup, tmp_path):
+    """A config without model.distance_scale was trained on raw metres: scale 1."""
+    meta = {"config": config.to_dict(CFG), "feat_dim": 8, "step": 0, "manifest_hash": ""}
+    del meta["config"]["model"]["distance_scale"]
+    checkpoint.save(tmp_path / "old.npz", {"params": setup["params"]}, meta)
+    _, cfg_old, _ = evaluate.load_checkpoint(tmp_path / "old.npz")
+    _, cfg_new, _ = evaluate.load_checkpoint(setup["root"] / "plain.npz")
+    assert cfg_old.model.distance_scale == 1.0
+    assert cfg_new.model.distance_scale == MODEL.distance_scale == 5.0
+
+
 def test_embed_split_chunks_pad_and_match_the_model(setup):
     params, test = setup["params"], setup["splits"]["test"]
     full = evaluate.embed_split(params, MODEL, test, batch=8)  # 3 full chunks
