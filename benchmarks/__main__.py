@@ -52,7 +52,7 @@ def _jobs(quick: bool, out: Path) -> dict[str, tuple[list[str], tuple[str, ...]]
             [
                 "benchmarks/train_throughput.py",
                 *(
-                    ["--sizes", "paper", "--batches", "64", "256", "--min-time", "0.5"]
+                    ["--sizes", "paper", "--batches", "256", "--min-time", "0.5"]
                     + ["--profile-batch", "64"]
                     if quick
                     else []

@@ -91,9 +91,10 @@ def bench_point(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: floa
     embed = jax.jit(jax.vmap(lambda p, g: model.embed(p, g, mcfg), in_axes=(None, 0)))
     emb = _point(embed, (params, graphs), 2 * batch, min_time)
     step = _point(stepper.step, (params, state, pairs), batch, min_time)
+    # The jitted step (called as training calls it) must not retrace on a new batch.
+    jax.block_until_ready(stepper.step(params, state, pairs))
     traces_before = stepper.traces["step"]
-    for _ in range(3):  # the jitted step must not retrace on new batches of the same shape
-        stepper.step(params, state, pairs_batch(batch, seed=1))
+    jax.block_until_ready(stepper.step(params, state, pairs_batch(batch, seed=1)))
     return {
         "batch": batch,
         "embed_graphs_per_s": emb["per_s"],
