@@ -52,8 +52,8 @@ def _jobs(quick: bool, out: Path) -> dict[str, tuple[list[str], tuple[str, ...]]
             [
                 "benchmarks/train_throughput.py",
                 *(
-                    ["--sizes", "paper", "--batches", "256", "--min-time", "0.5"]
-                    + ["--profile-batch", "64"]
+                    ["--sizes", "paper", "--batches", "64", "--min-time", "0.5"]
+                    + ["--profile-batch", "0"]  # the profile is in the full mode only
                     if quick
                     else []
                 ),
