@@ -33,7 +33,15 @@ from jax import Array
 from acoid_jax import config, nn
 from acoid_jax import graph as graph_lib
 
-__all__ = ["ModelConfig", "init", "embed", "edge_attention", "asap_clusters", "asap_readout"]
+__all__ = [
+    "ModelConfig",
+    "init",
+    "embed",
+    "edge_inputs",
+    "edge_attention",
+    "asap_clusters",
+    "asap_readout",
+]
 
 Params = dict[str, Any]
 EDGE_TYPES = ("spat", "temp")
@@ -269,6 +277,20 @@ def _layer(
     return jnp.where(node_mask[..., None], h, 0.0), beta
 
 
+def edge_inputs(g: graph_lib.STGraph, cfg: Any) -> tuple:
+    """What every layer reads of the graph's edges (computed once per graph).
+
+    returns (s_attr [T, O, O], s_mask [T, O, O], t_attr [O, T, T], t_mask [O, T, T],
+    inc [2, T, O] nodes with at least one edge of each type, node_mask [T, O])
+    """
+    s_mask, t_mask = graph_lib.spatial_mask(g), graph_lib.temporal_mask(g)
+    inc = jnp.stack([jnp.any(s_mask, axis=-1), jnp.any(t_mask, axis=-1).T])
+    # Distances in metres would swamp the features (e_ij w_e is ~10x a feature at 50 m):
+    # the attribute is d_ij / distance_scale.
+    s_attr = graph_lib.spatial_attr(g) / cfg.distance_scale
+    return s_attr, s_mask, graph_lib.temporal_attr(g), t_mask, inc, g.mask
+
+
 def embed(params: Params, g: graph_lib.STGraph, cfg: Any) -> tuple[Array, Array, Array]:
     """Node embeddings m, graph embedding z and semantic weights beta of one graph.
 
@@ -278,12 +300,7 @@ def embed(params: Params, g: graph_lib.STGraph, cfg: Any) -> tuple[Array, Array,
     """
     act = nn.activation(cfg.activation)
     node_mask = g.mask
-    s_mask, t_mask = graph_lib.spatial_mask(g), graph_lib.temporal_mask(g)
-    inc = jnp.stack([jnp.any(s_mask, axis=-1), jnp.any(t_mask, axis=-1).T])  # [2, T, O]
-    # Distances in metres would swamp the features (e_ij w_e is ~10x a feature at 50 m):
-    # the attribute is d_ij / distance_scale.
-    s_attr = graph_lib.spatial_attr(g) / cfg.distance_scale
-    edges = (s_attr, s_mask, graph_lib.temporal_attr(g), t_mask, inc, node_mask)
+    edges = edge_inputs(g, cfg)
     # Zero padded features first: garbage (even NaN) times a zero weight is still NaN.
     x = jnp.where(node_mask[..., None], g.feat, 0.0)
     w_proj = params["proj"]["w"]  # Eq. 1, h = W_v v: folded into the first layer

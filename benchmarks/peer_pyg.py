@@ -77,10 +77,11 @@ def _require_torch():
 # Graphs: the padded grid -> PyG's node list and edge index (host side, NumPy).
 
 
-def to_pyg(g: graph_lib.STGraph, distance_scale: float = ModelConfig.distance_scale) -> dict:
+def to_pyg(g: graph_lib.STGraph, distance_scale: float) -> dict:
     """A batch of grid graphs [B, T, O, ...] as one PyG-style disjoint union.
 
-    The spatial edge attribute is the distance over `distance_scale`, as model.embed's.
+    The spatial edge attribute is the distance over `distance_scale` (pass the model
+    config's, so both networks see the same attribute as model.embed does).
 
     returns dict of torch tensors: x [N, F], batch [N], cell [N] (flat index into
     B*T*O), edge_index/edge_attr per edge type ([2, E] src -> dst, [E, 1]), num_graphs.
@@ -427,7 +428,7 @@ def check_agreement(
     copy_weights(params, net)
     g = pairs.ego
     m, z, beta = jax.jit(jax.vmap(lambda gg: model.embed(params, gg, cfg)))(g)
-    pm, pz, pb = peer_embed_dense(net, to_pyg(g))
+    pm, pz, pb = peer_embed_dense(net, to_pyg(g, cfg.distance_scale))
     diff = {
         "m": float(np.max(np.abs(np.asarray(m) - pm))),
         "z": float(np.max(np.abs(np.asarray(z) - pz))),
@@ -438,7 +439,7 @@ def check_agreement(
         vg = jax.jit(jax.value_and_grad(train.batch_objective, has_aux=True), static_argnums=(2, 3))
         (loss, _), gr = vg(params, pairs, cfg, tcfg)
         net.zero_grad()
-        ploss = peer_loss(net, to_pyg(_both_sides(pairs)), labels(pairs), tcfg)
+        ploss = peer_loss(net, to_pyg(_both_sides(pairs), cfg.distance_scale), labels(pairs), tcfg)
         ploss.backward()
         ploss = float(ploss.detach())
         diff["loss"] = abs(float(loss) - ploss) / max(abs(float(loss)), 1e-6)
@@ -476,7 +477,7 @@ def bench(batches, threads: int, min_time: float, min_reps: int, train_batches) 
         d = big.take(np.arange(b))
         g = d.ego
         t0 = time.perf_counter()
-        data = to_pyg(g)
+        data = to_pyg(g, cfg.distance_scale)
         conv_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         compiled = embed.lower(params, g).compile()
@@ -510,7 +511,7 @@ def bench(batches, threads: int, min_time: float, min_reps: int, train_batches) 
         d = big.take(np.arange(b))
         pairs = graph_lib.Pair(d.ego, d.collab)
         t0 = time.perf_counter()
-        data, lab = to_pyg(_both_sides(pairs)), labels(pairs)
+        data, lab = to_pyg(_both_sides(pairs), cfg.distance_scale), labels(pairs)
         conv_s = time.perf_counter() - t0
         state = opt.init(params)
         t0 = time.perf_counter()

@@ -115,31 +115,28 @@ def bench_point(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: floa
 
 
 def _network_prefix(params, g: graph_lib.STGraph, cfg, stop: str):
-    """model.embed's forward cut after `stop` (a profile probe; mirrors model.embed)."""
+    """model.embed's network cut after `stop` (a profile probe, built of model's parts).
+
+    stop: "spatial" (only the spatial attention of every layer), "temporal" (both edge
+    types, summed without semantic weights) or "all" (model._layer: the full network
+    before pooling).
+    """
     act = nn.activation(cfg.activation)
-    s_mask, t_mask = graph_lib.spatial_mask(g), graph_lib.temporal_mask(g)
-    s_attr, t_attr = graph_lib.spatial_attr(g), graph_lib.temporal_attr(g)
-    x = jnp.where(g.mask[..., None], g.feat, 0.0)
-    w_proj = params["proj"]["w"]
-    outs = []
+    edges = model.edge_inputs(g, cfg)
+    s_attr, s_mask, t_attr, t_mask, _, node_mask = edges
+    x = jnp.where(node_mask[..., None], g.feat, 0.0)
     for i, layer in enumerate(params["layers"]):
-        proj = w_proj if i == 0 else None
-        hs = model.edge_attention(layer["spat"], x, s_attr, s_mask, cfg.heads, act, proj)
-        if stop == "spatial":
-            outs.append(hs)
-            x = hs
+        proj = params["proj"]["w"] if i == 0 else None
+        if stop == "all":
+            x, _ = model._layer(layer, x, edges, cfg.heads, act, proj)
             continue
-        xt = x.swapaxes(0, 1)
-        ht = model.edge_attention(layer["temp"], xt, t_attr, t_mask, cfg.heads, act, proj)
-        ht = ht.swapaxes(0, 1)
+        h = model.edge_attention(layer["spat"], x, s_attr, s_mask, cfg.heads, act, proj)
         if stop == "temporal":
-            outs.append(hs + ht)
-            x = hs + ht
-            continue
-        inc = jnp.stack([jnp.any(s_mask, axis=-1), jnp.any(t_mask, axis=-1).T])
-        beta = model._semantic_weights(layer["sem"], hs, ht, inc)
-        x = jnp.where(g.mask[..., None], beta[0] * hs + beta[1] * ht, 0.0)
-    return x if not outs else outs[-1]
+            xt = x.swapaxes(0, 1)
+            ht = model.edge_attention(layer["temp"], xt, t_attr, t_mask, cfg.heads, act, proj)
+            h = h + ht.swapaxes(0, 1)
+        x = h
+    return x
 
 
 def profile(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: float) -> list[dict]:

@@ -6,6 +6,7 @@ Thresholds are always chosen on the validation runs; the test runs are only scor
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import time
 from pathlib import Path
@@ -53,15 +54,21 @@ QUICK = Sizes(
 )
 
 
-def add_size_flags(parser) -> None:
-    """--seconds, --train-runs, --steps, ... : one flag per Sizes field (None = default)."""
+def experiment_parser(doc: str) -> argparse.ArgumentParser:
+    """The flags every experiment script shares: --quick, --work, --out, and one flag
+    per Sizes field (--seconds, --train-runs, --steps, ...; None = the default)."""
+    p = argparse.ArgumentParser(description=doc.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
+    p.add_argument("--work", default="data/experiments", help="logs, datasets and runs")
+    p.add_argument("--out", default=str(RESULTS), help="results folder")
     for f in dataclasses.fields(Sizes):
-        parser.add_argument(
+        p.add_argument(
             f"--{f.name.replace('_', '-')}",
             type={"int": int, "float": float}[str(f.type)],
             default=None,
             help=f"override Sizes.{f.name}",
         )
+    return p
 
 
 def sizes_from(args) -> Sizes:

@@ -12,7 +12,6 @@ Writes experiments/results/fig4_bandwidth{,-quick}.{csv,png}.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
@@ -29,15 +28,11 @@ from acoid_jax import evaluate, sweep, train  # noqa: E402
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true")
+    p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-2")
     p.add_argument("--max-budget", type=int, default=None)
     p.add_argument("--max-rounds", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--work", default="data/experiments")
-    p.add_argument("--out", default=str(C.RESULTS))
-    C.add_size_flags(p)
     args = p.parse_args(argv)
     sizes = C.sizes_from(args)
     kmax = args.max_budget or (4 if args.quick else 16)

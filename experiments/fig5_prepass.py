@@ -13,7 +13,6 @@ validation nodes retrieved the same way). Writes experiments/results/fig5_prepas
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
@@ -59,13 +58,9 @@ def best_tau(module, params, bcfg, pairs, budgets, sent, k_max):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true")
+    p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-1")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--work", default="data/experiments")
-    p.add_argument("--out", default=str(C.RESULTS))
-    C.add_size_flags(p)
     args = p.parse_args(argv)
     sizes = C.sizes_from(args)
     work, out = Path(args.work), Path(args.out)

@@ -10,7 +10,6 @@ Writes experiments/results/fig5_temporal{,-quick}.{csv,png}.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import sys
@@ -23,14 +22,10 @@ import _common as C  # noqa: E402
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true")
+    p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-1")
     p.add_argument("--windows", default=None, help="comma list (default 1..8; quick 1,3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--work", default="data/experiments")
-    p.add_argument("--out", default=str(C.RESULTS))
-    C.add_size_flags(p)
     args = p.parse_args(argv)
     base = C.sizes_from(args)
     windows = [

@@ -13,7 +13,6 @@ random query nodes). Writes experiments/results/table1{,-quick}.{csv,md}.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
@@ -27,15 +26,11 @@ SCENARIOS = ("normal-1", "normal-2", "normal-3", "crowd")
 
 
 def parse(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
+    p = C.experiment_parser(__doc__)
     p.add_argument("--scenarios", default=",".join(SCENARIOS))
     p.add_argument("--methods", default=",".join(C.METHODS))
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
-    p.add_argument("--work", default="data/experiments", help="logs, datasets and runs")
-    p.add_argument("--out", default=str(C.RESULTS))
     p.add_argument("--tag", default=None, help="output name (default table1 / table1-quick)")
-    C.add_size_flags(p)
     return p.parse_args(argv)
 
 
