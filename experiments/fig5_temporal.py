@@ -1,11 +1,14 @@
 """Fig. 5 (left) of the paper: BIS against the window length T = 1..8.
 
-    python experiments/fig5_temporal.py             # normal-1, T = 1..8
-    python experiments/fig5_temporal.py --quick     # T = 1, 3; tiny sizes
+    python experiments/fig5_temporal.py             # normal-1, T = 1..8, seeds 0,1,2
+    python experiments/fig5_temporal.py --quick     # T = 1, 3; seed 0; tiny sizes
 
 For each T the dataset is rebuilt from the same logs with `data.window = T`, our model
-is trained, τ chosen on validation and the test run scored at k = 4, R = 3.
-Writes experiments/results/fig5_temporal{,-quick}.{csv,png}.
+is trained once per seed, τ chosen on validation and the test run scored at k = 4, R = 3.
+One seed's spread in Table I (BIS ± 0.1) is as large as the differences between windows,
+so the figure is the mean ± std over seeds. Writes experiments/results/
+fig5_temporal{,-quick}.csv (one row per T and seed), fig5_temporal{,-quick}-mean.csv
+(mean and std per T) and .png.
 """
 
 from __future__ import annotations
@@ -16,16 +19,32 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C  # noqa: E402
+
+
+def summarise(rows: list[dict], windows: list[int]) -> list[dict]:
+    """Per window: mean and sample std (0 for one seed) of every metric over the seeds."""
+    out = []
+    for t in windows:
+        mine = [r for r in rows if r["window"] == t]
+        row = {"window": t, "seeds": len(mine)}
+        for m in C.METRICS:
+            v = np.array([r[m] for r in mine], float)
+            row[f"{m}_mean"] = float(v.mean())
+            row[f"{m}_std"] = float(v.std(ddof=1)) if len(v) > 1 else 0.0
+        out.append(row)
+    return out
 
 
 def main(argv=None) -> int:
     p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-1")
     p.add_argument("--windows", default=None, help="comma list (default 1..8; quick 1,3)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick 0)")
     args = p.parse_args(argv)
     base = C.sizes_from(args)
     windows = [
@@ -34,18 +53,26 @@ def main(argv=None) -> int:
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "fig5_temporal-quick" if args.quick else "fig5_temporal"
+    seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     rows, t0 = [], time.perf_counter()
     for t in windows:
         sizes = dataclasses.replace(base, window=t)
         cfg = C.scenario_config(args.scenario, sizes, logs=work / "logs", cache=work / "cache")
         splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
-        got = C.run_ours(cfg, splits, work / "runs" / tag / f"T{t}", args.seed, log=print)
-        rows.append({"window": t, **{m: got["ours"][m] for m in C.METRICS}})
-        print(f"T={t}: BIS {got['ours']['bis']:.4f}, F1 {got['ours']['f1']:.4f}")
+        for seed in seeds:
+            run_dir = work / "runs" / tag / f"T{t}-s{seed}"
+            got = C.run_ours(cfg, splits, run_dir, seed, log=print)
+            rows.append({"window": t, "seed": seed, **{m: got["ours"][m] for m in C.METRICS}})
+            print(f"T={t} seed {seed}: BIS {got['ours']['bis']:.4f}, F1 {got['ours']['f1']:.4f}")
     with open(out / f"{tag}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, ["window", *C.METRICS])
+        w = csv.DictWriter(f, ["window", "seed", *C.METRICS])
         w.writeheader()
         w.writerows(rows)
+    summary = summarise(rows, windows)
+    with open(out / f"{tag}-mean.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, list(summary[0]))
+        w.writeheader()
+        w.writerows(summary)
     try:
         import matplotlib
 
@@ -53,7 +80,16 @@ def main(argv=None) -> int:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(4, 3))
-        ax.plot([r["window"] for r in rows], [r["bis"] for r in rows], "o-")
+        ax.plot([r["window"] for r in rows], [r["bis"] for r in rows], ".", color="0.6")
+        ax.errorbar(
+            windows,
+            [r["bis_mean"] for r in summary],
+            yerr=[r["bis_std"] for r in summary],
+            fmt="o-",
+            capsize=3,
+            label=f"mean ± std, {len(seeds)} seed{'s' * (len(seeds) > 1)}",
+        )
+        ax.legend(fontsize=7)
         ax.set_xlabel("window length T (frames)")
         ax.set_ylabel("BIS (collaborator → ego)")
         ax.set_title(f"{args.scenario}, k = 4, R = 3")

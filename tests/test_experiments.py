@@ -86,6 +86,8 @@ def test_figures_quick(tmp_path):
         )
     assert len(rows(tmp_path / "r" / "fig4_bandwidth-quick.csv")) == 2 * 4 * 3
     assert [r["window"] for r in rows(tmp_path / "r" / "fig5_temporal-quick.csv")] == ["1", "3"]
+    mean = rows(tmp_path / "r" / "fig5_temporal-quick-mean.csv")
+    assert [(r["window"], r["seeds"]) for r in mean] == [("1", "1"), ("3", "1")]
     assert {r["query_nodes"] for r in rows(tmp_path / "r" / "fig5_prepass-quick.csv")} == {
         "random",
         "retrieved",
