@@ -5,7 +5,10 @@
     python -m acoid_jax.simulate --net my.net.xml.gz --seconds 30 --seed 3 --out runs/sim
 
 One ``.mcap`` and one ``.summary.json`` per run, plus ``summary.json`` over all runs.
-Runs go to a ``spawn`` process pool (libsumo holds one simulation per process).
+Runs go to a ``spawn`` process pool (libsumo holds one simulation per process). A run
+steps SUMO in a second process while the first senses and records (``--no-pipeline``:
+one process); with ``--workers`` the workers fill the cores and each runs in-process
+unless there are two cores per worker.
 """
 
 from __future__ import annotations
@@ -38,6 +41,13 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--warmup", type=float, default=None, help="simulated seconds before recording")
     ap.add_argument(
         "--scene-hz", type=float, default=1.0, help="rate of the Foxglove /scene channel (0 = off)"
+    )
+    ap.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="run SUMO in the same process as the sensing and recording (default: a "
+        "second process steps SUMO on a machine with two or more cores; not with --workers "
+        "filling the cores)",
     )
     ap.add_argument("--no-progress", action="store_true")
     return ap
@@ -78,6 +88,8 @@ def main(argv=None) -> int:
         warmup=args.warmup,
         scene_hz=args.scene_hz,
     )
+    if args.no_pipeline:
+        common["pipeline"] = False
     jobs = [
         dict(name_or_spec=n, seconds=args.seconds, seed=s, **common) for n in names for s in seeds
     ]

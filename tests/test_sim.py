@@ -1,8 +1,11 @@
-"""Real SUMO runs end to end: log content, schemas, determinism, faults, CLI, crowd density."""
+"""Real SUMO runs end to end: log content, schemas, determinism, faults, CLI, crowd density,
+the two-process pipeline (SUMO in a child) against the in-process run."""
 
 import hashlib
 import json
+import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 
@@ -12,7 +15,7 @@ from _schema_check import check
 
 from acoid_jax.io import LogError, iter_frames, iter_messages, read_metadata, read_summary
 from acoid_jax.io.schemas import decode_f32
-from acoid_jax.sim import SCENARIOS, Demand, ScenarioSpec, StaticConfig, run_scenario
+from acoid_jax.sim import SCENARIOS, Demand, ScenarioSpec, SimError, StaticConfig, run_scenario
 from acoid_jax.sim.sensor import CLASS_NAMES
 
 TINY = ScenarioSpec(
@@ -31,6 +34,11 @@ TINY = ScenarioSpec(
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
     return run_scenario(TINY, 3.0, 7, str(out)), out
+
+
+def _sha(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def _detection_bytes(path):
@@ -216,8 +224,11 @@ def test_cli_parallel_workers(tmp_path):
     assert r.returncode == 0, r.stderr
     runs = json.load(open(tmp_path / "summary.json"))["runs"]
     assert sorted(x["seed"] for x in runs) == [1, 2]
+    from acoid_jax.sim.sumo_proc import default_pipeline
+
     for x in runs:
         assert os.path.isfile(x["path"]) and read_summary(x["path"])["frames"] == 5
+        assert x["pipeline"] is default_pipeline(2)  # 2 workers: a child only on >= 4 cores
 
 
 def test_crowd_density():
@@ -231,3 +242,86 @@ def test_crowd_density():
     assert s["window_nodes"]["median"] > 50
     assert s["covisible_pairs"] > 0.3 * s["pairs_in_range"]
     assert set(SCENARIOS) == {"normal-1", "normal-2", "normal-3", "crowd"}
+
+
+def test_pipeline_and_in_process_write_identical_logs(run, tmp_path):
+    s, _ = run
+    piped = run_scenario(TINY, 3.0, 7, str(tmp_path / "p"), pipeline=True)
+    local = run_scenario(TINY, 3.0, 7, str(tmp_path / "l"), pipeline=False)
+    assert piped["pipeline"] is True and local["pipeline"] is False
+    assert _sha(piped["path"]) == _sha(local["path"]) == _sha(s["path"])
+    assert {"setup_s", "sumo_s", "wait_s", "sense_s", "record_s"} <= set(piped["timing"])
+    assert "wait_s" not in local["timing"]
+    assert local["timing"]["record_s"] >= 0 and piped["timing"]["record_s"] >= 0
+
+
+def _trunc_net(tmp_path):
+    p = tmp_path / "trunc.net.xml"
+    p.write_text('<?xml version="1.0"?>\n<net version="1.20"><edge id="a"')
+    return str(p)
+
+
+def test_pipeline_child_failure_is_the_same_sim_error(tmp_path):
+    """A malformed network passes the parent's early check and fails in the child's
+    demand generation: the parent raises the in-process run's SimError, leaves no log."""
+    net = _trunc_net(tmp_path)
+    msgs = []
+    for pipe in (True, False):
+        with pytest.raises(SimError, match="no demand could be generated") as err:
+            run_scenario(net, 1.0, 0, str(tmp_path / str(pipe)), pipeline=pipe)
+        msgs.append(str(err.value))
+        assert not [f for f in os.listdir(tmp_path / str(pipe)) if ".mcap" in f]
+    assert msgs[0] == msgs[1]
+    assert not [p for p in multiprocessing.active_children() if p.name == "acoid-sumo"]
+
+
+def _sumo_child():
+    kids = [p for p in multiprocessing.active_children() if p.name == "acoid-sumo"]
+    assert len(kids) == 1
+    return kids[0]
+
+
+def test_pipeline_child_death_aborts_the_log(tmp_path):
+    killed = []
+
+    def kill_child(_k):
+        if not killed:
+            kid = _sumo_child()
+            os.kill(kid.pid, signal.SIGKILL)
+            killed.append(kid.pid)
+
+    with pytest.raises(SimError, match=r"SUMO process died \(killed by SIGKILL\)"):
+        run_scenario(TINY, 60.0, 7, str(tmp_path), pipeline=True, progress=kill_child)
+    assert killed
+    assert os.path.isfile(tmp_path / "tiny_s7.mcap.tmp")  # aborted, not finished
+    assert not os.path.exists(tmp_path / "tiny_s7.mcap")
+
+
+def test_pipeline_parent_failure_stops_the_child(tmp_path):
+    pids = []
+
+    def fail(_k):
+        pids.append(_sumo_child().pid)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_scenario(TINY, 60.0, 7, str(tmp_path), pipeline=True, progress=fail)
+    assert pids
+    with pytest.raises(ProcessLookupError):
+        os.kill(pids[0], 0)  # stopped and reaped
+    assert not [p for p in multiprocessing.active_children() if p.name == "acoid-sumo"]
+    assert not os.path.exists(tmp_path / "tiny_s7.mcap")
+
+
+def test_pipeline_falls_back_in_a_daemonic_pool_worker(run, tmp_path):
+    """multiprocessing.Pool workers are daemonic and may not have children: the run goes
+    in-process there (same log), instead of failing."""
+    from acoid_jax.sim.batch import _job
+
+    s, _ = run
+    job = dict(name_or_spec=TINY, seconds=3.0, seed=7, out_dir=str(tmp_path), pipeline=True)
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        (res,) = pool.map(_job, [job])
+    assert "error" not in res, res
+    assert res["pipeline"] is False
+    assert _sha(res["path"]) == _sha(s["path"])

@@ -7,6 +7,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 
 from acoid_jax.sim.scenarios import SimError
+from acoid_jax.sim.sumo_proc import default_pipeline
 
 
 def _job(job: dict) -> dict:
@@ -24,7 +25,9 @@ def run_many(jobs: list, workers: int = 1, on_done=None, progress=None) -> list:
 
     ``workers > 1`` uses a ``spawn`` pool (never ``fork``: the parent may hold JAX).
     Failed runs give ``{"error": message, ...}``. ``on_done(summary)`` is called as runs
-    finish; ``progress`` (frame callback) is passed to in-process runs only.
+    finish; ``progress`` (frame callback) is passed to in-process runs only. In a pool,
+    jobs without their own ``pipeline`` run SUMO in the worker itself unless there are
+    at least two cores per worker (see ``run_scenario``'s ``pipeline``).
     """
     results = []
     if workers <= 1 or len(jobs) == 1:
@@ -34,10 +37,14 @@ def run_many(jobs: list, workers: int = 1, on_done=None, progress=None) -> list:
             if on_done:
                 on_done(res)
         return results
+    n = min(workers, len(jobs))
+    # W workers already keep W cores busy: a SUMO child per run pays off only with 2W.
+    pipe = default_pipeline(n)
+    jobs = [{"pipeline": pipe, **job} for job in jobs]  # a job's own choice wins
     ctx = multiprocessing.get_context("spawn")
     # An executor, not mp.Pool: a worker that dies (a crash inside SUMO) raises
     # BrokenProcessPool here instead of hanging the pool forever.
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool:
+    with ProcessPoolExecutor(n, mp_context=ctx) as pool:
         for res in pool.map(_job, jobs):
             results.append(res)
             if on_done:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import os
 import tempfile
 import time as _time
@@ -19,33 +20,17 @@ import numpy as np
 from acoid_jax.io import foxglove, jsontext
 from acoid_jax.io.schemas import LOG_FORMAT, LOG_VERSION, detections_topic, encode_f16, encode_f32
 from acoid_jax.io.writer import encode
-from acoid_jax.sim import network, perception
-from acoid_jax.sim.agents import Agents
+from acoid_jax.sim import perception, sumo_proc
 from acoid_jax.sim.appearance import AppearanceConfig, AppearanceTable
-from acoid_jax.sim.scenarios import SimError, build_demand, build_network, resolve, sumo_home
+from acoid_jax.sim.scenarios import SimError, resolve
 from acoid_jax.sim.sensor import CLASS_NAMES, CLS, SENSOR_PRESETS, Scene, SensorConfig, new_tracker
 from acoid_jax.sim.static import place_static
 from acoid_jax.sim.summary import RunStats
+from acoid_jax.sim.sumo_proc import default_pipeline
 
 
 def _r(a, nd: int = 3) -> list:
     return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
-
-
-def _start_sumo(net: str, routes: list, seed: int, step_length: float) -> None:
-    import libsumo
-
-    # Teleport after 300 s stuck (SUMO's default): dense demand can gridlock a grid, and a
-    # frozen jam would stall the connected vehicles for the rest of the run.
-    opts = (
-        f"--step-length {step_length} --seed {seed} --time-to-teleport 300 "
-        "--no-step-log true --no-warnings true --ignore-route-errors true"
-    )
-    cmd = ["sumo", "-n", net, "-r", ",".join(routes), *opts.split()]
-    try:
-        libsumo.start(cmd)
-    except Exception as exc:
-        raise SimError(f"SUMO failed to start on {net}: {exc}") from None
 
 
 def check_out_dir(out_dir: str) -> None:
@@ -55,6 +40,36 @@ def check_out_dir(out_dir: str) -> None:
             pass
     except OSError as exc:
         raise SimError(f"cannot write to output folder {out_dir}: {exc.strerror or exc}") from None
+
+
+class _Moving:
+    """The moving agents as the parent sees them: the SUMO side's registrations (ids from
+    0) shifted by the number of static objects, with per-object class and size arrays
+    grown once per frame with new agents (what ``Agents`` keeps on the SUMO side)."""
+
+    def __init__(self, first: int):
+        self.first = self.next = first
+        self.oid: dict[str, int] = {}  # sumo id -> object id
+        self.cls: list[int] = []  # per object id - first
+        self.size: list[tuple] = []
+        self._cls = np.zeros(0, dtype=np.int64)
+        self._size = np.zeros((0, 3))
+
+    def add(self, new: list) -> list:
+        """Register ``(oid - first, sumo id, cls, size)`` rows; ``(oid, sumo id, cls)``."""
+        out = []
+        for o, a, c, sz in new:
+            o += self.first
+            self.oid[a] = o
+            self.cls.append(c)
+            self.size.append(sz)
+            out.append((o, a, c))
+        self.next = self.first + len(self.cls)
+        cls = np.array([c for _, _, c, _ in new], dtype=np.int64)
+        size = np.array([sz for _, _, _, sz in new], dtype=np.float64).reshape(-1, 3)
+        self._cls = np.concatenate([self._cls, cls])
+        self._size = np.concatenate([self._size, size])
+        return out
 
 
 def run_scenario(
@@ -72,12 +87,20 @@ def run_scenario(
     comm_range: float = 100.0,
     name: str | None = None,
     progress=None,
+    pipeline: bool | None = None,
 ) -> dict:
     """Simulate, sense and record one run; returns the summary (also written as JSON).
 
     Writes ``out_dir/NAME.mcap`` (NAME = ``{scenario}_s{seed}`` unless given) and
     ``NAME.summary.json``. ``progress(k)`` is called after every recorded frame.
     Raises ``SimError`` on bad input or a SUMO failure.
+
+    ``pipeline``: True runs SUMO in a ``spawn`` child process that steps and reads the
+    agents while this one senses, encodes and writes (two cores busy instead of one);
+    False runs everything here; None (default) = True where two cores are available.
+    Where no child can be started (inside a daemonic ``multiprocessing.Pool`` worker,
+    or the start fails) it runs in-process. Either way the log is the same, byte for
+    byte; ``summary["pipeline"]`` says which ran.
     """
     t_wall = _time.perf_counter()
     spec = resolve(name_or_spec)
@@ -97,42 +120,51 @@ def run_scenario(
     check_out_dir(out_dir)
     stem = name or f"{spec.name}_s{seed}"
     path = os.path.join(out_dir, stem + ".mcap")
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise SimError(
+            "run_scenario was called while a spawned process imported the main module: "
+            "put the calling code under `if __name__ == '__main__':`"
+        )
+    use_pipe = default_pipeline() if pipeline is None else bool(pipeline)
+    if use_pipe and sumo_proc.can_start_child() is not None:
+        use_pipe = False
 
     with tempfile.TemporaryDirectory(prefix="acoid-sim-") as work:
-        net_file = build_network(spec, seed, work)
-        routes = build_demand(spec, net_file, seed, warm + seconds, work)
-        sumo_home()
-        _start_sumo(net_file, routes, seed, step_length)
-        import libsumo as ls
-
+        job = dict(
+            spec=spec,
+            seed=seed,
+            seconds=seconds,
+            warm=warm,
+            step_length=step_length,
+            stride=stride,
+            n_eq=n_eq,
+            work=work,
+        )
+        child = local = None
+        if use_pipe:
+            child = sumo_proc.SumoProcess(job, n_frames)
+            try:
+                child.start()
+            except (OSError, RuntimeError, AssertionError, ValueError):
+                child, use_pipe = None, False  # no child here: run SUMO in this process
+        if child is None:
+            local = sumo_proc.SumoSide(**job)
+        clock = _time.perf_counter
         writer = None
         try:
-            net = network.extract_network()
+            info = (child or local).open()
+            net, net_file = info["net"], info["net_file"]
+            timing = {"setup_s": clock() - t_wall, "sense_s": 0.0}
+            if child is not None:
+                frames = child.frames()  # the child warms up and steps meanwhile
+            else:
+                local.warm_up()
+                frames = (local.frame() for _ in range(n_frames))
             static = place_static(net, spec.static, seed)
-            rng_routes = np.random.default_rng([seed, 1])
-            need = (warm + seconds) * 15.0 + 500.0
-            try:
-                eq_routes = network.equipped_routes(net, n_eq, spec.route_radius, need, rng_routes)
-            except ValueError as exc:
-                raise SimError(f"{spec.name}: {exc}") from None
             vids = [f"ego{i}" for i in range(n_eq)]
-            for i, (vid, edges) in enumerate(zip(vids, eq_routes, strict=True)):
-                ls.route.add(f"route_{vid}", edges)
-                ls.vehicle.add(
-                    vid,
-                    f"route_{vid}",
-                    typeID="DEFAULT_VEHTYPE",
-                    depart=str(round(min(i * 2.0, warm), 1)),
-                    departLane="best",
-                )
-            clock = _time.perf_counter
-            timing = {"setup_s": clock() - t_wall, "sumo_s": 0.0, "sense_s": 0.0}
-            t0 = clock()
-            for _ in range(warm_steps):
-                ls.simulationStep()
 
             s_n = len(static.name)
-            agents = Agents(first_id=s_n)
+            agents = _Moving(first=s_n)
             table = AppearanceTable(app_cfg, seed)
             table.ensure(np.arange(s_n), static.cls)
             trackers = {v: new_tracker() for v in vids}
@@ -155,6 +187,7 @@ def run_scenario(
                 net_file,
                 s_n,
                 scene_hz,
+                info["sumo_version"],
             )
             from acoid_jax.io import LogWriter
 
@@ -188,20 +221,15 @@ def run_scenario(
                     "size": _r(static.size),
                 },
             )
-            timing["sumo_s"] += clock() - t0
-            for k in range(n_frames):
-                t0 = clock()
-                for _ in range(stride):
-                    ls.simulationStep()
+            k = -1
+            for k, (row_m, xy, yaw, new) in enumerate(frames):
+                t1 = clock()
                 sim_step = warm_steps + (k + 1) * stride
                 ns = round(sim_step * step_length * 1e9)
                 st = {"step": k, "time": round(sim_step * step_length, 6)}
-                names, oid, cls, xy, yaw, size = agents.boxes(ls)
-                t1 = clock()
-                timing["sumo_s"] += t1 - t0
-                if agents.new:
-                    new = agents.new
-                    agents.new = []
+                if new:
+                    sizes = _r([sz for _, _, _, sz in new])
+                    new = agents.add(new)
                     ids = np.array([o for o, _, _ in new])
                     table.ensure(ids, np.array([c for _, _, c in new]))
                     writer.write(
@@ -214,9 +242,12 @@ def run_scenario(
                             "cls": [c for _, _, c in new],
                             "static": [False] * len(new),
                             "palette": table.palette_id[ids].tolist(),
-                            "size": _r([agents.size[o - s_n] for o in ids.tolist()]),
+                            "size": sizes,
                         },
                     )
+                oid = row_m + s_n
+                cls = agents._cls[row_m]
+                size = agents._size[row_m]
                 scene = Scene(
                     oid=np.concatenate([np.arange(s_n), oid]),
                     cls=np.concatenate([static.cls, cls]),
@@ -260,6 +291,8 @@ def run_scenario(
                     )
                 if progress is not None:
                     progress(1)
+            if k != n_frames - 1:  # pragma: no cover - the SUMO side ends early
+                raise SimError(f"SUMO gave {k + 1} of {n_frames} frames")
             moving = agents.cls
             summary = {
                 "scenario": spec.name,
@@ -280,11 +313,30 @@ def run_scenario(
         finally:
             if writer is not None:
                 writer.abort()
-            ls.close()
+            if child is not None:
+                child.close()  # stops a child still running (a failure here)
+            if local is not None:
+                local.close()
     wall = _time.perf_counter() - t_wall
-    timing["record_s"] = wall - sum(timing.values())  # encoding, writing, statistics
+    if child is not None:
+        # Two processes: the parent's wall = setup + wait + sense + record; "sumo_s"
+        # is the child's time in SUMO steps and state queries, concurrent with them.
+        timing["sumo_s"] = child.child_timing.get("sumo_s", 0.0)
+        timing["send_s"] = child.child_timing.get("send_s", 0.0)
+        timing["wait_s"] = child.wait_s
+        busy = timing["setup_s"] + timing["wait_s"] + timing["sense_s"]
+    else:
+        timing["sumo_s"] = local.sumo_s
+        busy = timing["setup_s"] + timing["sumo_s"] + timing["sense_s"]
+    timing["record_s"] = wall - busy  # encoding, writing, statistics (this process)
     timing = {k: round(v, 3) for k, v in timing.items()}
-    summary = {**summary, "path": path, "wall_s": round(wall, 3), "timing": timing}
+    summary = {
+        **summary,
+        "path": path,
+        "wall_s": round(wall, 3),
+        "pipeline": use_pipe,
+        "timing": timing,
+    }
     with open(os.path.join(out_dir, stem + ".summary.json"), "w") as f:
         json.dump(summary, f, indent=2, sort_keys=True)
     return summary
@@ -306,10 +358,9 @@ def _metadata(
     net_file,
     s_n,
     scene_hz,
+    sumo_version,
 ) -> dict:
     """The /metadata message (schema ``acoid.Metadata``)."""
-    import libsumo
-
     return {
         "format": LOG_FORMAT,
         "version": LOG_VERSION,
@@ -321,7 +372,7 @@ def _metadata(
         "step_length": step_length,
         "warmup": warm,
         "frames": n_frames,
-        "sumo_version": libsumo.getVersion()[1].removeprefix("SUMO ").strip(),
+        "sumo_version": sumo_version,
         "acoid_jax_version": _version(),
         "sensor": dataclasses.asdict(sensor),
         "appearance": dataclasses.asdict(app_cfg),
