@@ -58,6 +58,7 @@ def main(argv=None) -> int:
     from acoid_jax.progress import bar
     from acoid_jax.sim import SimError, resolve, run_many
     from acoid_jax.sim.runner import check_out_dir
+    from acoid_jax.sim.sumo_proc import default_pipeline
 
     try:
         names = (
@@ -88,11 +89,13 @@ def main(argv=None) -> int:
         warmup=args.warmup,
         scene_hz=args.scene_hz,
     )
-    if args.no_pipeline:
-        common["pipeline"] = False
     jobs = [
         dict(name_or_spec=n, seconds=args.seconds, seed=s, **common) for n in names for s in seeds
     ]
+    # W workers already keep W cores busy: a SUMO child per run pays off only with 2W.
+    at_once = 1 if len(jobs) == 1 else max(1, min(args.workers, len(jobs)))
+    pipe = not args.no_pipeline and default_pipeline(at_once)
+    jobs = [{**job, "pipeline": pipe} for job in jobs]
     show = not args.no_progress
     if len(jobs) == 1 or args.workers == 1:
         results = []

@@ -231,6 +231,12 @@ def test_cli_parallel_workers(tmp_path):
         assert x["pipeline"] is default_pipeline(2)  # 2 workers: a child only on >= 4 cores
 
 
+def test_library_runs_in_process_by_default(run, tmp_path):
+    """run_scenario never spawns unless asked: an unguarded caller must not re-run."""
+    s = run_scenario(TINY, 1.0, 7, str(tmp_path))
+    assert s["pipeline"] is False
+
+
 def test_crowd_density():
     """The crowd scenario: > 20 current-frame objects near the intersection, T=5 > 50 nodes."""
     import tempfile

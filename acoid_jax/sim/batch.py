@@ -7,7 +7,6 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 
 from acoid_jax.sim.scenarios import SimError
-from acoid_jax.sim.sumo_proc import default_pipeline
 
 
 def _job(job: dict) -> dict:
@@ -25,9 +24,8 @@ def run_many(jobs: list, workers: int = 1, on_done=None, progress=None) -> list:
 
     ``workers > 1`` uses a ``spawn`` pool (never ``fork``: the parent may hold JAX).
     Failed runs give ``{"error": message, ...}``. ``on_done(summary)`` is called as runs
-    finish; ``progress`` (frame callback) is passed to in-process runs only. In a pool,
-    jobs without their own ``pipeline`` run SUMO in the worker itself unless there are
-    at least two cores per worker (see ``run_scenario``'s ``pipeline``).
+    finish; ``progress`` (frame callback) is passed to in-process runs only. A job's
+    ``pipeline`` is passed on as given (default in-process; see ``run_scenario``).
     """
     results = []
     if workers <= 1 or len(jobs) == 1:
@@ -38,9 +36,6 @@ def run_many(jobs: list, workers: int = 1, on_done=None, progress=None) -> list:
                 on_done(res)
         return results
     n = min(workers, len(jobs))
-    # W workers already keep W cores busy: a SUMO child per run pays off only with 2W.
-    pipe = default_pipeline(n)
-    jobs = [{"pipeline": pipe, **job} for job in jobs]  # a job's own choice wins
     ctx = multiprocessing.get_context("spawn")
     # An executor, not mp.Pool: a worker that dies (a crash inside SUMO) raises
     # BrokenProcessPool here instead of hanging the pool forever.

@@ -26,7 +26,6 @@ from acoid_jax.sim.scenarios import SimError, resolve
 from acoid_jax.sim.sensor import CLASS_NAMES, CLS, SENSOR_PRESETS, Scene, SensorConfig, new_tracker
 from acoid_jax.sim.static import place_static
 from acoid_jax.sim.summary import RunStats
-from acoid_jax.sim.sumo_proc import default_pipeline
 
 
 def _r(a, nd: int = 3) -> list:
@@ -87,7 +86,7 @@ def run_scenario(
     comm_range: float = 100.0,
     name: str | None = None,
     progress=None,
-    pipeline: bool | None = None,
+    pipeline: bool = False,
 ) -> dict:
     """Simulate, sense and record one run; returns the summary (also written as JSON).
 
@@ -97,10 +96,13 @@ def run_scenario(
 
     ``pipeline``: True runs SUMO in a ``spawn`` child process that steps and reads the
     agents while this one senses, encodes and writes (two cores busy instead of one);
-    False runs everything here; None (default) = True where two cores are available.
-    Where no child can be started (inside a daemonic ``multiprocessing.Pool`` worker,
-    or the start fails) it runs in-process. Either way the log is the same, byte for
-    byte; ``summary["pipeline"]`` says which ran.
+    False (default) runs everything here. Opt-in, because ``spawn`` re-imports the
+    caller's main module in the child: a script or notebook cell calling this without an
+    ``if __name__ == "__main__":`` guard would run again there (``python -m
+    acoid_jax.simulate`` opts in where two cores are free). Where no child can be
+    started (inside a daemonic ``multiprocessing.Pool`` worker, or the start fails) it
+    runs in-process. Either way the log is the same, byte for byte;
+    ``summary["pipeline"]`` says which ran.
     """
     t_wall = _time.perf_counter()
     spec = resolve(name_or_spec)
@@ -125,7 +127,7 @@ def run_scenario(
             "run_scenario was called while a spawned process imported the main module: "
             "put the calling code under `if __name__ == '__main__':`"
         )
-    use_pipe = default_pipeline() if pipeline is None else bool(pipeline)
+    use_pipe = bool(pipeline)
     if use_pipe and sumo_proc.can_start_child() is not None:
         use_pipe = False
 
