@@ -73,6 +73,13 @@ class TrainConfig:
     warmup: int = 0  # linear warm-up steps; > 0 switches on cosine decay to `steps`
     weight_decay: float = 0.0
     clip_norm: float = 1.0
+    # Pairs per gradient chunk: a larger batch is split into equal chunks whose gradients
+    # are summed in a lax.scan (the same mean gradient), because on a CPU the activations
+    # of one big vmapped batch outgrow the caches. Paper size, 2-core CPU, same run:
+    # 256 pairs 23.5-28.2 pairs/s whole, 37.0 in chunks of 64, 39.5 in chunks of 32;
+    # 64 pairs 32.8-34.2 whole, 37.1-37.6 in chunks of 32. 0 = the whole batch at once;
+    # used only when it divides train.batch (the default batch 32 is one chunk).
+    microbatch: int = 32
     loss: str = _choice("paper", "paper", "sun")
     gamma: float = 40.0
     delta_p: float = 0.2
@@ -204,6 +211,8 @@ def check(cfg: Config) -> Config:
     for key, value in positive.items():
         if value < 1:
             raise ConfigError(f"{key}: must be at least 1, got {value}")
+    if cfg.train.microbatch < 0:
+        raise ConfigError(f"train.microbatch: must be >= 0, got {cfg.train.microbatch}")
     if cfg.model.width % cfg.model.heads:
         raise ConfigError(
             f"model.width ({cfg.model.width}) must be a multiple of model.heads ({cfg.model.heads})"

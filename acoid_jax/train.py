@@ -79,6 +79,41 @@ def batch_objective(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[jax.Arra
     return summed.loss, summed
 
 
+def chunks(n: int, batch: int) -> int:
+    """How many micro-batches a batch of `batch` pairs is split into (1 = none)."""
+    return batch // n if 0 < n < batch and batch % n == 0 else 1
+
+
+def batch_gradient(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[Any, StepOut]:
+    """Gradient of the mean batch loss and the summed counts, over micro-batches.
+
+    pairs: Pair of [B, ...] arrays. With `tcfg.microbatch` = n dividing B (n < B), the
+    batch is cut into B/n strided chunks (chunk c = pairs c, c + B/n, ...: on a sharded
+    batch axis every chunk keeps pairs on every device) whose gradients a `lax.scan`
+    sums: the same mean gradient, with one chunk's activations alive at a time.
+    """
+    grad_fn = jax.value_and_grad(batch_objective, has_aux=True)
+    b = jax.tree_util.tree_leaves(pairs)[0].shape[0]
+    c = chunks(getattr(tcfg, "microbatch", 0), b)
+    if c == 1:
+        (_, out), grads = grad_fn(params, pairs, mcfg, tcfg)
+        return grads, out
+    split = jax.tree_util.tree_map(
+        lambda a: a.reshape(b // c, c, *a.shape[1:]).swapaxes(0, 1), pairs
+    )
+
+    def body(acc, chunk):
+        (_, out), g = grad_fn(params, chunk, mcfg, tcfg)
+        return jax.tree_util.tree_map(jnp.add, acc, (g, out)), None
+
+    first = jax.tree_util.tree_map(lambda a: a[0], split)
+    (_, out0), g0 = jax.eval_shape(lambda p, ch: grad_fn(p, ch, mcfg, tcfg), params, first)
+    init = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), (g0, out0))
+    (grads, out), _ = jax.lax.scan(body, init, split)
+    grads = jax.tree_util.tree_map(lambda g: g / c, grads)
+    return grads, out._replace(loss=out.loss / c)
+
+
 def make_optimizer(tcfg) -> optim.Optimizer:
     lr = (
         optim.warmup_cosine(tcfg.lr, tcfg.warmup, tcfg.steps, final=0.1 * tcfg.lr)
@@ -109,8 +144,7 @@ def make_stepper(opt: optim.Optimizer, mcfg, tcfg, mesh: Mesh | None = None) -> 
 
     def step(params, state, pairs):
         traces["step"] += 1
-        grad_fn = jax.value_and_grad(batch_objective, has_aux=True)
-        (_, out), grads = grad_fn(params, pairs, mcfg, tcfg)
+        grads, out = batch_gradient(params, pairs, mcfg, tcfg)
         updates, state = opt.update(grads, state, params)
         return optim.apply_updates(params, updates), state, out
 

@@ -93,6 +93,48 @@ def test_step_compiles_once(dataset):
     assert stepper.traces["step"] == 1
 
 
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_microbatched_gradient_equals_whole_batch(dataset, n):
+    """Chunked accumulation is the mean of the chunks' gradients (tight) and the whole
+    batch's gradient (loose), with the same loss and counts."""
+    tr, _ = dataset
+    whole, chunked = tiny_cfg("--train.microbatch", "0"), tiny_cfg("--train.microbatch", str(n))
+    assert train.chunks(n, 8) == 8 // n and train.chunks(0, 8) == 1
+    from acoid_jax import model
+
+    params = model.init(jax.random.key(0), whole.model, tr.ego.feat.shape[-1])
+    pairs = train.as_pairs(tr.take(np.arange(8)))
+    ga, oa = jax.jit(lambda p, b: train.batch_gradient(p, b, whole.model, whole.train))(
+        params, pairs
+    )
+    gb, ob = jax.jit(lambda p, b: train.batch_gradient(p, b, chunked.model, chunked.train))(
+        params, pairs
+    )
+    np.testing.assert_allclose(float(oa.loss), float(ob.loss), rtol=1e-5)
+    assert (float(oa.hits), float(oa.count)) == (float(ob.hits), float(ob.count))
+    c = 8 // n
+    grad = jax.jit(jax.grad(lambda p, b: train.batch_objective(p, b, whole.model, whole.train)[0]))
+    per_chunk = [
+        grad(params, jax.tree_util.tree_map(lambda a, k=k: a[k::c], pairs)) for k in range(c)
+    ]
+    mean = jax.tree_util.tree_map(lambda *g: sum(g) / c, *per_chunk)
+    leaves = jax.tree_util.tree_leaves
+    scale = max(float(np.abs(np.asarray(g)).max()) for g in leaves(ga))
+    for x, y, z in zip(leaves(mean), leaves(gb), leaves(ga), strict=True):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=1e-6 * scale)
+        # Against the whole batch only loosely: ASAP's top-k meets exact ties (one
+        # clique, one fitness) and vmap's batch size changes which tied node takes the
+        # gradient (the loss is the same; measured 9e-5 of the largest gradient even in
+        # float64), so chunking moves the subgradient, not the mean.
+        np.testing.assert_allclose(np.asarray(y), np.asarray(z), rtol=0, atol=2e-3 * scale)
+
+
+def test_microbatch_that_does_not_divide_the_batch_is_not_used():
+    assert train.chunks(3, 8) == 1 and train.chunks(8, 8) == 1 and train.chunks(16, 8) == 1
+    with pytest.raises(C.ConfigError, match="train.microbatch"):
+        tiny_cfg("--train.microbatch", "-1")
+
+
 def test_resume_gives_identical_params(dataset, tmp_path):
     tr, va = dataset
     cfg = tiny_cfg("--train.steps", "40", "--train.checkpoint_every", "20")
