@@ -92,3 +92,33 @@ def test_figures_quick(tmp_path):
         "random",
         "retrieved",
     }
+
+
+def test_val_study_smoke(tmp_path):
+    """Variants are scored on the validation run, one row per variant and seed."""
+    out = run(
+        "val_study.py",
+        "--quick",
+        "--scenario",
+        "normal-1",
+        "--seeds",
+        "0",
+        "--seconds",
+        "6",
+        "--steps",
+        "3",
+        "--work",
+        str(tmp_path / "w"),
+        "--out",
+        str(tmp_path / "r"),
+        "base=",
+        "pool1=--model.pool_ratio 1.0",
+    )
+    got = rows(tmp_path / "r" / "val_study-normal-1.csv")
+    assert [(r["variant"], r["overrides"]) for r in got] == [
+        ("base", ""),
+        ("pool1", "--model.pool_ratio 1.0"),
+    ]
+    for r in got:
+        assert 0.0 <= float(r["ours_f1"]) <= 1.0 and 0.0 <= float(r["ours_ne_f1"]) <= 1.0
+    assert '"variant": "pool1"' in out

@@ -1,0 +1,76 @@
+"""Validation study: our model's F1 / BIS on a scenario's validation run under variants.
+
+    python experiments/val_study.py --scenario normal-1 --seeds 0,1 \\
+        "base=" "sun=--train.loss sun" "pool1=--model.pool_ratio 1.0"
+
+Each variant is NAME=OVERRIDES (config overrides on top of the Table I settings of
+`_common.scenario_config`). The model is trained on the training runs, and both τ and
+the metrics come from the validation run (k = 4, R = 3, collaborator -> ego): only the
+comparison between variants counts, never the test run — this is how settings are
+chosen without tuning on test data. Variants that override `--data.*` rebuild the
+dataset. Prints one JSON row per (variant, seed) and writes
+experiments/results/val_study-SCENARIO.csv.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as C  # noqa: E402
+
+from acoid_jax import config as config_lib  # noqa: E402
+from acoid_jax import evaluate, train  # noqa: E402
+
+
+def variants(specs: list[str]) -> dict[str, list[str]]:
+    out = {}
+    for spec in specs:
+        name, _, overrides = spec.partition("=")
+        out[name] = overrides.split()
+    return out
+
+
+def main(argv=None) -> int:
+    p = C.experiment_parser(__doc__)
+    p.add_argument("--scenario", default="normal-1")
+    p.add_argument("--seeds", default="0,1")
+    p.add_argument("variant", nargs="+", help="NAME=OVERRIDES, e.g. 'sun=--train.loss sun'")
+    args = p.parse_args(argv)
+    sizes = C.sizes_from(args)
+    work, out = Path(args.work), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = C.scenario_config(args.scenario, sizes, logs=work / "logs", cache=work / "cache")
+    rows = []
+    for name, extra in variants(args.variant).items():
+        for seed in [int(s) for s in args.seeds.split(",")]:
+            cfg = config_lib.apply_overrides(base, [*extra, "--train.seed", str(seed)])
+            splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
+            val = {"train": splits["train"], "val": splits["val"], "test": splits["val"]}
+            t0 = time.perf_counter()
+            run = work / "runs" / "val_study" / f"{args.scenario}-{name}-s{seed}"
+            res = train.train(cfg, val["train"], None, run, quiet=True)
+            rep = evaluate.report(cfg, res.params, val, policies=("ours", "ours_ne"), seed=seed)
+            row = {"variant": name, "overrides": " ".join(extra), "seed": seed}
+            for pol in ("ours", "ours_ne"):
+                got = C._row(rep["policies"][pol])
+                row |= {f"{pol}_{k}": got[k] for k in ("f1", "bis")}
+            row["seconds"] = round(time.perf_counter() - t0, 1)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    path = out / f"val_study-{args.scenario}.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
