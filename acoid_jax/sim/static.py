@@ -1,6 +1,6 @@
 """Static street objects placed from the road network: pure NumPy on a plain net description.
 
-The network is a ``NetGeom`` dict (see ``runner.extract_network``, or build one by hand):
+The network is a ``NetGeom`` dict (see ``network.extract_network``, or build one by hand):
   {"edges": [{"id", "from", "to", "lanes": [{"shape": [[x, y], ...], "width", "ped_only"}]}],
    "tls_edges": [edge id, ...] (edges ending at a traffic light), "focus": (x, y)}
 with lanes in SUMO's order (index 0 = rightmost, the sidewalk when there is one).
