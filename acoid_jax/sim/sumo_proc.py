@@ -1,10 +1,11 @@
 """The SUMO side of a run: network, demand, libsumo stepping and agent boxes.
 
 ``SumoSide`` is what ``run_scenario`` needs from SUMO, frame by frame. It runs either
-in the calling process (``run_scenario(..., pipeline=False)``) or in a ``spawn`` child
-(``SumoProcess``, the default), which sends its frames to the parent through a pipe
-while the parent senses, encodes and writes the previous ones: libsumo holds the GIL
-while it steps, so only a second process overlaps the two halves of a run.
+in the calling process (``run_scenario(..., pipeline=False)``, the default) or in a
+``spawn`` child (``SumoProcess``, ``pipeline=True``; the simulate CLI opts in), which
+sends its frames to the parent through a pipe while the parent senses, encodes and
+writes the previous ones: libsumo holds the GIL while it steps, so only a second
+process overlaps the two halves of a run.
 
 Both ways the parent sees the same sequence of values, so the log is the same, byte for
 byte. Object ids here start at 0; the parent adds the number of static objects.
