@@ -94,7 +94,7 @@ def batch_gradient(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[Any, Step
     """
     grad_fn = jax.value_and_grad(batch_objective, has_aux=True)
     b = jax.tree_util.tree_leaves(pairs)[0].shape[0]
-    c = chunks(getattr(tcfg, "microbatch", 0), b)
+    c = chunks(tcfg.microbatch, b)
     if c == 1:
         (_, out), grads = grad_fn(params, pairs, mcfg, tcfg)
         return grads, out

@@ -7,6 +7,7 @@ Thresholds are always chosen on the validation runs; the test runs are only scor
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import time
 from pathlib import Path
@@ -224,6 +225,14 @@ def appearance_floor(cfg, log=print) -> dict:
     paths = [data_lib.log_path(cfg, s) for s in cfg.data.test_seeds]
     res = [evaluate_log(str(p), comm_range=cfg.data.comm_range) for p in paths]
     return {k: float(np.mean([r[k] for r in res])) for k in ("precision", "recall", "f1")}
+
+
+def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> None:
+    """rows as CSV at path (columns: `fields`, default the first row's keys)."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields or list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
 
 
 def mean_std(values) -> str:

@@ -13,7 +13,6 @@ validation nodes retrieved the same way). Writes experiments/results/fig5_prepas
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from pathlib import Path
@@ -123,10 +122,7 @@ def main(argv=None) -> int:
         row["covis_precision"] = float(np.asarray(met.covis_precision)[-1, 0])
         rows.append(row)
         print(row)
-    with open(out / f"{tag}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    C.write_csv(out / f"{tag}.csv", rows)
     print(f"{tag}: wall {time.perf_counter() - t0:.0f} s")
     return 0
 

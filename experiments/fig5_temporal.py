@@ -13,7 +13,6 @@ fig5_temporal{,-quick}.csv (one row per T and seed), fig5_temporal{,-quick}-mean
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import sys
 import time
@@ -64,15 +63,9 @@ def main(argv=None) -> int:
             got = C.run_ours(cfg, splits, run_dir, seed, log=print)
             rows.append({"window": t, "seed": seed, **{m: got["ours"][m] for m in C.METRICS}})
             print(f"T={t} seed {seed}: BIS {got['ours']['bis']:.4f}, F1 {got['ours']['f1']:.4f}")
-    with open(out / f"{tag}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, ["window", "seed", *C.METRICS])
-        w.writeheader()
-        w.writerows(rows)
+    C.write_csv(out / f"{tag}.csv", rows, ["window", "seed", *C.METRICS])
     summary = summarise(rows, windows)
-    with open(out / f"{tag}-mean.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, list(summary[0]))
-        w.writeheader()
-        w.writerows(summary)
+    C.write_csv(out / f"{tag}-mean.csv", summary)
     try:
         import matplotlib
 

@@ -13,7 +13,6 @@ random query nodes). Writes experiments/results/table1{,-quick}.{csv,md}.
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from pathlib import Path
@@ -53,10 +52,7 @@ def markdown(rows: list[dict], floors: dict, scenarios, methods, note: str) -> s
 
 
 def write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0) -> None:
-    with open(out / f"{tag}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, ["scenario", "method", "seed", *C.METRICS, "tau"])
-        w.writeheader()
-        w.writerows(rows)
+    C.write_csv(out / f"{tag}.csv", rows, ["scenario", "method", "seed", *C.METRICS, "tau"])
     done = [s for s in scenarios if s in floors]
     wall = time.perf_counter() - t0
     note = (

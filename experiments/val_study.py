@@ -14,7 +14,6 @@ experiments/results/val_study-SCENARIO.csv.
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 import time
@@ -64,10 +63,7 @@ def main(argv=None) -> int:
             rows.append(row)
             print(json.dumps(row), flush=True)
     path = out / f"val_study-{args.scenario}.csv"
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    C.write_csv(path, rows)
     print(f"wrote {path}")
     return 0
 

@@ -44,30 +44,22 @@ def check_out_dir(out_dir: str) -> None:
 class _Moving:
     """The moving agents as the parent sees them: the SUMO side's registrations (ids from
     0) shifted by the number of static objects, with per-object class and size arrays
-    grown once per frame with new agents (what ``Agents`` keeps on the SUMO side)."""
+    (rows = object id - first) grown once per frame with new agents."""
 
     def __init__(self, first: int):
         self.first = self.next = first
         self.oid: dict[str, int] = {}  # sumo id -> object id
-        self.cls: list[int] = []  # per object id - first
-        self.size: list[tuple] = []
-        self._cls = np.zeros(0, dtype=np.int64)
-        self._size = np.zeros((0, 3))
+        self.cls = np.zeros(0, dtype=np.int64)
+        self.size = np.zeros((0, 3))
 
     def add(self, new: list) -> list:
         """Register ``(oid - first, sumo id, cls, size)`` rows; ``(oid, sumo id, cls)``."""
-        out = []
-        for o, a, c, sz in new:
-            o += self.first
-            self.oid[a] = o
-            self.cls.append(c)
-            self.size.append(sz)
-            out.append((o, a, c))
+        out = [(o + self.first, a, c) for o, a, c, _ in new]
+        self.oid.update((a, o) for o, a, _ in out)
+        self.cls = np.concatenate([self.cls, np.array([c for _, _, c in out], dtype=np.int64)])
+        size = np.array([sz for *_, sz in new], dtype=np.float64).reshape(-1, 3)
+        self.size = np.concatenate([self.size, size])
         self.next = self.first + len(self.cls)
-        cls = np.array([c for _, _, c, _ in new], dtype=np.int64)
-        size = np.array([sz for _, _, _, sz in new], dtype=np.float64).reshape(-1, 3)
-        self._cls = np.concatenate([self._cls, cls])
-        self._size = np.concatenate([self._size, size])
         return out
 
 
@@ -248,8 +240,8 @@ def run_scenario(
                         },
                     )
                 oid = row_m + s_n
-                cls = agents._cls[row_m]
-                size = agents._size[row_m]
+                cls = agents.cls[row_m]
+                size = agents.size[row_m]
                 scene = Scene(
                     oid=np.concatenate([np.arange(s_n), oid]),
                     cls=np.concatenate([static.cls, cls]),
@@ -295,7 +287,7 @@ def run_scenario(
                     progress(1)
             if k != n_frames - 1:  # pragma: no cover - the SUMO side ends early
                 raise SimError(f"SUMO gave {k + 1} of {n_frames} frames")
-            moving = agents.cls
+            moving = agents.cls.tolist()
             summary = {
                 "scenario": spec.name,
                 "seed": int(seed),
