@@ -58,7 +58,10 @@ def unflatten(template: Any, arrays: dict[str, np.ndarray], prefix: str, source:
         want = np.shape(leaf)
         if arr.shape != want:
             raise CheckpointError(f"{source}: {name} has shape {arr.shape}, expected {want}")
-        leaves.append(arr.astype(np.asarray(leaf).dtype, copy=False))
+        dtype = np.asarray(leaf).dtype
+        if arr.dtype != dtype and not np.can_cast(arr.dtype, dtype, "same_kind"):
+            raise CheckpointError(f"{source}: {name} has dtype {arr.dtype}, expected {dtype}")
+        leaves.append(arr.astype(dtype, copy=False))
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
 
@@ -91,12 +94,31 @@ def read(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         with np.load(path, allow_pickle=False) as data:
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("a single array, not an .npz archive")
             arrays = {k: data[k] for k in data.files}
+    except IsADirectoryError:
+        raise CheckpointError(f"checkpoint {path} is a folder, not a file") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint: {err}") from None
+    except Exception as err:  # zlib, struct, KeyError...: a damaged archive all the same
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or not a checkpoint: {type(err).__name__}: {err}"
+        ) from None
     if _META not in arrays:
         raise CheckpointError(f"checkpoint {path} has no metadata (not written by acoid_jax?)")
-    meta = json.loads(arrays.pop(_META).tobytes().decode())
+    try:
+        meta = json.loads(arrays.pop(_META).tobytes().decode())
+    except ValueError as err:  # JSON and UTF-8 errors
+        raise CheckpointError(f"checkpoint {path} has corrupt metadata: {err}") from None
+    if (
+        not isinstance(meta, dict)
+        or not isinstance(meta.get("step"), int)
+        or isinstance(meta.get("step"), bool)
+        or meta["step"] < 0
+        or not isinstance(meta.get("config"), dict)
+    ):
+        raise CheckpointError(f"checkpoint {path} has malformed metadata (no step or config)")
     return arrays, meta
 
 

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from acoid_jax import config as config_lib
 
@@ -30,6 +32,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("acoid_jax.data", "DataError"),
         ("acoid_jax.checkpoint", "CheckpointError"),
         ("acoid_jax.io", "LogError"),
+        ("acoid_jax.sim.scenarios", "SimError"),
     ):
         mod = sys.modules.get(module)
         if mod is not None and hasattr(mod, name):
@@ -42,6 +45,29 @@ def register_user_error(kind: type[BaseException]) -> None:
     global USER_ERRORS
     if kind not in USER_ERRORS:
         USER_ERRORS = (*USER_ERRORS, kind)
+
+
+def check_out_dir(path, what: str = "--out") -> Path:
+    """`path` as a folder that can be created (or already is one); nothing is created.
+
+    Raises UserError naming the first part of the path that is not a folder."""
+    path = Path(path)
+    for part in (path, *path.parents):
+        if part.exists():
+            if not part.is_dir():
+                kind = "is a file" if part == path else f"has a file {part} in its path"
+                raise UserError(f"{what} {path}: {kind}, not a folder")
+            if not os.access(part, os.W_OK | os.X_OK) and part != path:
+                raise UserError(f"{what} {path}: cannot create it (no write access to {part})")
+            break
+    return path
+
+
+def check_sim(cfg: config_lib.Config) -> None:
+    """Fail early (SimError, a user error) on a scenario or network that cannot run."""
+    from acoid_jax.sim.scenarios import resolve
+
+    resolve(cfg.sim.net or cfg.sim.scenario)
 
 
 def parser(prog: str, description: str) -> argparse.ArgumentParser:

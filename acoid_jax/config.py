@@ -11,6 +11,7 @@ turn it into that message and exit code 2.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -197,35 +198,123 @@ def update(cfg: Config, section: str, key: str, value: Any) -> Config:
     return dataclasses.replace(cfg, **{section: new_section})
 
 
-def check(cfg: Config) -> Config:
-    """Cross-field checks that types alone cannot express."""
-    positive = {
-        "data.window": cfg.data.window,
-        "data.slots": cfg.data.slots,
-        "model.width": cfg.model.width,
-        "model.heads": cfg.model.heads,
-        "model.layers": cfg.model.layers,
-        "train.batch": cfg.train.batch,
-        "sharing.k_max": cfg.sharing.k_max,
-    }
-    for key, value in positive.items():
-        if value < 1:
-            raise ConfigError(f"{key}: must be at least 1, got {value}")
-    if cfg.train.microbatch < 0:
-        raise ConfigError(f"train.microbatch: must be >= 0, got {cfg.train.microbatch}")
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _at_least_1(v) -> bool:
+    return v >= 1
+
+
+def _non_negative(v) -> bool:
+    return v >= 0
+
+
+def _unit(v) -> bool:
+    return 0.0 <= v <= 1.0
+
+
+def _net_name(v: str) -> bool:
+    return v == "" or v.endswith((".net.xml", ".net.xml.gz"))
+
+
+def _seeds(v) -> bool:
+    return all(s >= 0 for s in v)
+
+
+# Per-field rules: {"section.key": (predicate, what the value must be)}. Every field
+# with a range is here; fields not listed (strings with choices, booleans, the seed)
+# are checked by their type and choices alone. Floats must also be finite.
+RULES: dict[str, tuple[Any, str]] = {
+    "sim.net": (_net_name, 'a .net.xml or .net.xml.gz file, or "" for the scenario\'s own'),
+    "sim.seconds": (_positive, "> 0"),
+    "sim.equipped": (_non_negative, ">= 0 (0 = the scenario's own number)"),
+    "sim.hz": (_positive, "> 0"),
+    "sim.workers": (_at_least_1, ">= 1"),
+    "sim.logs": (bool, "a folder name (not empty)"),
+    "data.window": (_at_least_1, ">= 1"),
+    "data.slots": (_at_least_1, ">= 1"),
+    "data.comm_range": (_positive, "> 0"),
+    "data.stride": (_at_least_1, ">= 1"),
+    "data.train_seeds": (lambda v: bool(v) and _seeds(v), "a non-empty list of seeds >= 0"),
+    "data.val_seeds": (_seeds, "seeds >= 0"),
+    "data.test_seeds": (_seeds, "seeds >= 0"),
+    "data.cache": (bool, "a folder name (not empty)"),
+    "model.in_proj": (_at_least_1, ">= 1"),
+    "model.width": (_at_least_1, ">= 1"),
+    "model.heads": (_at_least_1, ">= 1"),
+    "model.layers": (_at_least_1, ">= 1"),
+    "model.pool_ratio": (lambda v: 0.0 < v <= 1.0, "in (0, 1]"),
+    "model.distance_scale": (_positive, "> 0"),
+    "train.steps": (_at_least_1, ">= 1"),
+    "train.batch": (_at_least_1, ">= 1"),
+    "train.lr": (_positive, "> 0"),
+    "train.warmup": (_non_negative, ">= 0"),
+    "train.weight_decay": (_non_negative, ">= 0"),
+    "train.clip_norm": (_non_negative, ">= 0 (0 = no clipping)"),
+    "train.microbatch": (_non_negative, ">= 0 (0 = the whole batch)"),
+    "train.gamma": (_positive, "> 0"),
+    "train.delta_p": (_non_negative, ">= 0"),
+    "train.delta_n": (_non_negative, ">= 0"),
+    "train.eval_every": (_at_least_1, ">= 1"),
+    "train.checkpoint_every": (_at_least_1, ">= 1"),
+    "train.max_minutes": (_non_negative, ">= 0 (0 = no limit)"),
+    "train.out": (bool, "a folder name (not empty)"),
+    "sharing.budget": (_non_negative, ">= 0"),
+    "sharing.rounds": (_at_least_1, ">= 1"),
+    "sharing.lam": (_unit, "in [0, 1]"),
+    "sharing.k_max": (_at_least_1, ">= 1"),
+    "eval.tau": (lambda v: v is None or _unit(v), "in [0, 1], or none (chosen on val)"),
+    "eval.scale": (_positive, "> 0"),
+}
+
+
+def _cross_rules(cfg: Config) -> list[str]:
+    """Messages of every violated constraint between fields (empty: all good)."""
+    bad = []
     if cfg.model.width % cfg.model.heads:
-        raise ConfigError(
+        bad.append(
             f"model.width ({cfg.model.width}) must be a multiple of model.heads ({cfg.model.heads})"
         )
-    if not 0.0 < cfg.model.pool_ratio <= 1.0:
-        raise ConfigError(f"model.pool_ratio: must be in (0, 1], got {cfg.model.pool_ratio}")
-    if not 0 <= cfg.sharing.budget <= cfg.sharing.k_max:
-        raise ConfigError(
+    if cfg.sharing.budget > cfg.sharing.k_max:
+        bad.append(
             f"sharing.budget: must be in 0..sharing.k_max ({cfg.sharing.k_max}), "
             f"got {cfg.sharing.budget}"
         )
-    if not 0.0 <= cfg.sharing.lam <= 1.0:
-        raise ConfigError(f"sharing.lam: must be in [0, 1], got {cfg.sharing.lam}")
+    if cfg.sharing.budget > cfg.data.slots:
+        bad.append(
+            f"sharing.budget ({cfg.sharing.budget}) must not exceed data.slots "
+            f"({cfg.data.slots}): a vehicle has at most data.slots nodes to send"
+        )
+    if not cfg.sim.net:
+        from acoid_jax.sim.scenarios import SCENARIOS
+
+        if cfg.sim.scenario not in SCENARIOS:
+            bad.append(
+                f"sim.scenario: unknown scenario {cfg.sim.scenario!r}; allowed: "
+                f"{', '.join(SCENARIOS)} (or set sim.net to a .net.xml file)"
+            )
+    return bad
+
+
+def check(cfg: Config) -> Config:
+    """Every range and cross-field rule (``RULES`` and ``_cross_rules``), in one place.
+
+    Raises ConfigError naming the first bad key, the value and what is allowed."""
+    for key, (ok, what) in RULES.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if not ok(value):
+            shown = list(value) if isinstance(value, tuple) else value
+            raise ConfigError(f"{key}: must be {what}, got {shown!r}")
+    for section in SECTIONS:  # any float field, ruled or not, must be finite
+        for f in dataclasses.fields(getattr(cfg, section)):
+            value = getattr(getattr(cfg, section), f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{section}.{f.name}: must be a finite number, got {value!r}")
+    bad = _cross_rules(cfg)
+    if bad:
+        raise ConfigError(bad[0])
     return cfg
 
 
@@ -251,9 +340,15 @@ def load(path: str | Path, base: Config | None = None) -> Config:
     """Read a TOML config file."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {path} is a folder, not a TOML file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {path} is not a text file (not UTF-8)") from None
+    except OSError as err:
+        raise ConfigError(f"cannot read config file {path}: {err.strerror or err}") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
     return from_dict(data, base)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -212,6 +213,40 @@ def _meta(cfg: config_lib.Config, step: int, manifest_hash: str, feat_dim: int) 
     }
 
 
+def _keep_metrics(path: Path, step: int) -> None:
+    """Drop the rows of `path` (metrics.jsonl) after `step`, atomically (temp + rename):
+    a resumed run redoes those steps, a fresh one (step 0) starts a new file."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            row_step = json.loads(line)["step"]
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line of a killed run
+        if isinstance(row_step, int) and row_step <= step:
+            keep.append(line + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(keep))
+    os.replace(tmp, path)
+
+
+def check_resume(cfg: config_lib.Config, out: Path, feat_dim: int | None = None) -> dict:
+    """The meta of `out`/checkpoint.npz if it can resume `cfg` (same [model] config and,
+    when given, `feat_dim`); raises CheckpointError / ConfigError before anything is
+    written."""
+    ckpt = Path(out) / CHECKPOINT
+    _, meta = checkpoint.read(ckpt)
+    if meta.get("config", {}).get("model") != config_lib.to_dict(cfg)["model"]:
+        raise config_lib.ConfigError(f"{ckpt} was trained with another [model] config")
+    if feat_dim is not None and meta.get("feat_dim", feat_dim) != feat_dim:
+        raise checkpoint.CheckpointError(
+            f"{ckpt} was trained on {meta['feat_dim']} features per node, this dataset has "
+            f"{feat_dim} (another data.features or log format?)"
+        )
+    return meta
+
+
 def _append_jsonl(path: Path, row: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(row) + "\n")
@@ -249,6 +284,7 @@ def train(
         if meta["config"]["model"] != config_lib.to_dict(cfg)["model"]:
             raise config_lib.ConfigError(f"{ckpt} was trained with another [model] config")
         params, state, start = trees["params"], trees["opt_state"], int(meta["step"])
+    _keep_metrics(out / "metrics.jsonl", start)  # steps after `start` are redone
     stepper = make_stepper(opt, mcfg, tcfg, mesh)
     params, state = jax.device_put((params, state), stepper.replicated)
     total = tcfg.steps if steps is None else steps
@@ -351,11 +387,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.distributed:
         # None values are auto-detected (SLURM, Open MPI, JAX_COORDINATOR_ADDRESS, ...)
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-    out = Path(args.out or cfg.train.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(config_lib.dumps(cfg))
+    out = cli.check_out_dir(args.out or cfg.train.out)
+    if args.resume:
+        check_resume(cfg, out)  # before any simulation; nothing written yet
+    if not args.data:
+        cli.check_sim(cfg)
     print(config_lib.dumps(cfg))
     _, manifest, splits = load_dataset(cfg, args.data)
+    if args.resume:
+        check_resume(cfg, out, int(splits["train"].ego.feat.shape[-1]))
+    try:  # the input is known good: only now is the run folder written
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.toml").write_text(config_lib.dumps(cfg))
+    except OSError as err:
+        raise cli.UserError(f"--out {out}: cannot write the run folder: {err}") from None
     mhash = data_lib.manifest_hash(manifest)
     print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}; run folder: {out}")
     res = train(
