@@ -7,8 +7,8 @@ its heading, both seen from the ego.
 
 * `kabsch_2d`: weighted least squares (Umeyama without scale) in closed form, the angle
   from atan2 of the weighted cross-covariance.
-* `ransac_2d`: a fixed number of 2-point hypotheses drawn among the valid correspondences
-  with a seeded key (all hypotheses as one vectorised batch), scored by inlier count
+* `ransac_2d`: a fixed number of 2-point hypotheses drawn uniformly among the valid
+  correspondences with a seeded key (all hypotheses as one vectorised batch), scored by inlier count
   (ties: the smaller residual sum), then a weighted Kabsch refit on the best inlier set.
 * `correspondences_from_match`: the matcher's output (`matching.Match`) as padded
   src / dst / valid arrays.
@@ -26,7 +26,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from acoid_jax.graph import _safe_norm  # ‖x‖ with a finite gradient at 0
 from acoid_jax.matching import Match
@@ -162,18 +161,20 @@ def kabsch_2d(
 def _sample_pairs(key: jax.Array, valid: jax.Array, iters: int) -> jax.Array:
     """`[iters, 2]` int32 indices of 2 distinct entries, uniform among the valid ones.
 
-    Gumbel-top-2 over masked logits. Each entry's noise comes from fold_in(key_h, index), so
-    entries appended as padding do not change the draws among the existing ones.
+    Two uniforms per hypothesis pick ranks a != b among the n valid entries (b uniform over
+    the other n − 1), mapped to row indices through the running count of valid rows. The
+    draws do not depend on N, so padding appended after the valid rows changes nothing.
+    With n < 2 the pair repeats a row or includes an invalid one, and its fit is not ok.
     """
-    n = valid.shape[0]
-    idx = jnp.arange(n)
-    neg = jnp.finfo(jnp.float32).min
-
-    def one(k):
-        g = jax.vmap(lambda i: jax.random.gumbel(jax.random.fold_in(k, i)))(idx)
-        return lax.top_k(jnp.where(valid, g, neg), 2)[1]
-
-    return jax.vmap(one)(jax.random.split(key, iters)).astype(jnp.int32)
+    n = valid.sum()
+    rank = jnp.cumsum(valid) - 1  # [N] rank of each valid row among the valid ones
+    u = jax.random.uniform(key, (iters, 2))
+    a = jnp.minimum(jnp.floor(u[:, 0] * n), n - 1).astype(jnp.int32)
+    off = jnp.minimum(jnp.floor(u[:, 1] * (n - 1)), n - 2).astype(jnp.int32)
+    b = (a + 1 + off) % jnp.maximum(n, 1)
+    ab = jnp.stack([a, b], 1)  # [iters, 2] ranks
+    hit = valid[None, None, :] & (rank[None, None, :] == ab[:, :, None])  # [iters, 2, N]
+    return jnp.argmax(hit, axis=-1).astype(jnp.int32)
 
 
 def _residuals(pose: Pose2D, src: jax.Array, dst: jax.Array) -> jax.Array:

@@ -164,6 +164,15 @@ def test_ransac_recovers_the_transform_with_40_percent_outliers(jit, seed):
     assert not P.pose_success(*plain)
 
 
+def test_minimal_samples_are_uniform_distinct_pairs_of_valid_rows():
+    valid = jnp.asarray([1, 0, 1, 1, 0, 1, 0, 0], bool)
+    pick = np.asarray(jax.jit(P._sample_pairs, static_argnums=2)(jax.random.key(1), valid, 24000))
+    assert valid[pick].all() and (pick[:, 0] != pick[:, 1]).all()
+    _, counts = np.unique(pick[:, 0] * 8 + pick[:, 1], return_counts=True)
+    assert counts.size == 12  # every ordered pair of the 4 valid rows
+    assert np.abs(counts / 2000 - 1).max() < 0.1  # 2000 each expected; 5 sigma is ~0.1
+
+
 def test_ransac_samples_only_valid_rows():
     """Valid rows are clean; the invalid rows would form a larger consistent set if drawn."""
     src, dst, true = _clean(8, n=20)
