@@ -135,6 +135,28 @@ def test_kabsch_padding_and_permutation_invariance():
     _close_pose(P.kabsch_2d(src[perm], dst[perm], w[perm]), ref, atol=1e-5)
 
 
+def test_kabsch_gradients():
+    from jax.test_util import check_grads
+
+    src, dst, _ = _clean(15, n=6)
+    dst = dst + np.random.default_rng(16).normal(0, 0.3, dst.shape).astype(np.float32)
+    w = np.array([1.0, 0.5, 2.0, 1.0, 0.3, 1.5], np.float32)  # > 0: away from the kink
+
+    def f(d, w):
+        p = P.kabsch_2d(src, d, w)
+        return p.yaw + p.t.sum()
+
+    check_grads(
+        f,
+        (jnp.asarray(dst), jnp.asarray(w)),
+        order=1,
+        modes=["rev"],
+        eps=1e-3,
+        atol=1e-2,
+        rtol=1e-2,
+    )
+
+
 def test_kabsch_degenerate_inputs_give_no_pose_with_finite_values_and_gradients():
     src, dst, _ = _clean(7, n=5)
     for w in [np.zeros(5), np.eye(5)[2]]:  # no point, one point
@@ -183,6 +205,21 @@ def test_ransac_samples_only_valid_rows():
     assert bool(est.ok) and int(est.n_inliers) == 5
     _close_pose(est.pose, true)
     np.testing.assert_array_equal(est.inliers, valid)
+
+
+def test_ransac_ties_go_to_the_smaller_residual_sum():
+    """Two sets of 3 rows, each consistent with its own transform: the exact one wins."""
+    src, dst_a, true = _clean(16, n=6)
+    dst_b = np.asarray(P.apply(_pose(2.0, (30.0, -20.0)), src))
+    dst_b = dst_b + np.random.default_rng(17).normal(0, 0.1, dst_b.shape).astype(np.float32)
+    group_a = np.arange(6) % 2 == 0
+    dst = np.where(group_a[:, None], dst_a, dst_b)
+    pad = lambda x: np.pad(x, ((0, 6), (0, 0)))  # noqa: E731
+    for seed in range(3):
+        est = _ransac(pad(src), pad(dst), np.arange(12) < 6, seed)
+        assert int(est.n_inliers) == 3
+        np.testing.assert_array_equal(est.inliers[:6], group_a)
+        _close_pose(est.pose, true)
 
 
 def test_ransac_padding_invariance():
