@@ -42,12 +42,17 @@ class PairData(NamedTuple):
     ego, collab: STGraph with feat [P, T, O, F], pos [P, T, O, 3], mask [P, T, O], obj [P, T, O]
     run:  [P] int32  simulation seed the pair comes from
     step: [P] int32  frame index within that run
+    ego_pose, col_pose: [P, 4] float64 (x, y, z, yaw) the two vehicles' ground-truth
+        global poses at `step` (for visualisation only, never a model input); None in
+        synthetic data and in datasets built before they were saved
     """
 
     ego: STGraph
     collab: STGraph
     run: np.ndarray
     step: np.ndarray
+    ego_pose: np.ndarray | None = None
+    col_pose: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -61,6 +66,8 @@ class PairData(NamedTuple):
             STGraph(*(a[index] for a in self.collab)),
             self.run[index],
             self.step[index],
+            None if self.ego_pose is None else self.ego_pose[index],
+            None if self.col_pose is None else self.col_pose[index],
         )
 
 
@@ -124,10 +131,13 @@ def _covisible_count(a: np.ndarray, b: np.ndarray) -> int:
     return len(a.intersection(int(x) for x in b if x >= 0))
 
 
-def pairs_from_log(path: str | Path, cfg: DataConfig, run: int) -> tuple[list, Counts]:
+def pairs_from_log(
+    path: str | Path, cfg: DataConfig, run: int, *, poses: bool = False
+) -> tuple[list, Counts]:
     """All pairs of one log, streaming its frames.
 
-    returns: (list of (ego STGraph, collab STGraph, run, step) NumPy tuples, counts)
+    returns: (list of (ego STGraph, collab STGraph, run, step) NumPy tuples, counts);
+    with `poses`, each tuple also ends in both vehicles' ground-truth poses [4].
     """
     from acoid_jax.io import iter_frames, read_metadata
 
@@ -157,7 +167,8 @@ def pairs_from_log(path: str | Path, cfg: DataConfig, run: int) -> tuple[list, C
                 cov = _covisible_count(sa.graph.obj[-1][sa.graph.mask[-1]], sb.graph.obj[-1])
                 if cov == 0:  # every covisible object was an overflow drop
                     continue
-                out.append((sa.graph, sb.graph, run, frame.step))
+                item = (sa.graph, sb.graph, run, frame.step)
+                out.append((*item, va.pose, vb.pose) if poses else item)
                 c = Counts(
                     1,
                     2,
@@ -172,14 +183,18 @@ def pairs_from_log(path: str | Path, cfg: DataConfig, run: int) -> tuple[list, C
 
 
 def stack_pairs(items: Sequence[tuple]) -> PairData:
-    """Stack (ego, collab, run, step) tuples into one PairData."""
+    """Stack (ego, collab, run, step[, ego pose, collab pose]) tuples into one PairData
+    (poses only when every tuple has them)."""
     if not items:
         raise DataError("no pairs to stack: no two equipped vehicles shared an object")
     ego = stack_graphs([it[0] for it in items])
     col = stack_graphs([it[1] for it in items])
     run = np.array([it[2] for it in items], np.int32)
     step = np.array([it[3] for it in items], np.int32)
-    return PairData(ego, col, run, step)
+    poses = [None, None]
+    if all(len(it) >= 6 for it in items):
+        poses = [np.array([it[k] for it in items], np.float64).reshape(-1, 4) for k in (4, 5)]
+    return PairData(ego, col, run, step, *poses)
 
 
 # ----------------------------------------------------------------------------------
@@ -192,6 +207,8 @@ def save_split(path: Path, data: PairData) -> None:
     arrays = {f"ego_{k}": v for k, v in zip(_FIELDS, data.ego, strict=True)}
     arrays |= {f"col_{k}": v for k, v in zip(_FIELDS, data.collab, strict=True)}
     arrays |= {"run": data.run, "step": data.step}
+    if data.ego_pose is not None and data.col_pose is not None:
+        arrays |= {"ego_pose": data.ego_pose, "col_pose": data.col_pose}
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         np.savez_compressed(f, **arrays)
@@ -207,7 +224,10 @@ def load_split(path: str | Path) -> PairData:
         with np.load(path, allow_pickle=False) as z:
             ego = STGraph(*(z[f"ego_{k}"] for k in _FIELDS))
             col = STGraph(*(z[f"col_{k}"] for k in _FIELDS))
-            data = PairData(ego, col, z["run"], z["step"])
+            poses = [z[k] if k in z.files else None for k in ("ego_pose", "col_pose")]
+            if any(p is None for p in poses):  # built before the poses were saved
+                poses = [None, None]
+            data = PairData(ego, col, z["run"], z["step"], *poses)
     except Exception as err:  # zipfile, zlib, KeyError, ValueError: all mean corrupt
         raise DataError(f"dataset file {path} is corrupt or incomplete: {err}") from None
     return data
@@ -258,7 +278,7 @@ def build(
     for split, paths in logs.items():
         items, c = [], Counts()
         for p in paths:
-            got, cp = pairs_from_log(p, cfg, _run_seed(p))
+            got, cp = pairs_from_log(p, cfg, _run_seed(p), poses=True)
             items += got
             c.add(cp)
         splits[split] = stack_pairs(items)
@@ -345,6 +365,10 @@ def ensure_logs(cfg: Config, *, log=print) -> dict[str, list[Path]]:
         from acoid_jax.config import ConfigError
 
         raise ConfigError(f"data.*_seeds: splits must not share simulation runs, got {seeds}")
+    if cfg.sim.osm:  # the user's OpenStreetMap file: converted once, then a sim.net run
+        from acoid_jax.sim.osm import with_net
+
+        cfg = with_net(cfg, log=log)
     missing = sorted({s for ss in seeds.values() for s in ss if not log_path(cfg, s).is_file()})
     if missing:
         log(

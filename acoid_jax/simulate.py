@@ -3,6 +3,7 @@
     python -m acoid_jax.simulate --scenario normal-1 --seconds 60 --seed 0 --out runs/sim
     python -m acoid_jax.simulate --scenario normal-1,crowd --seeds 0,1,2 --workers 2 --out runs/sim
     python -m acoid_jax.simulate --net my.net.xml.gz --seconds 30 --seed 3 --out runs/sim
+    python -m acoid_jax.simulate --osm my-city.osm --seconds 60 --seed 0 --out runs/sim
 
 One ``.mcap`` and one ``.summary.json`` per run, plus ``summary.json`` over all runs.
 Runs go to a ``spawn`` process pool (libsumo holds one simulation per process). A run
@@ -28,6 +29,11 @@ def _parser() -> argparse.ArgumentParser:
         "--scenario", help="scenario name(s), comma-separated: normal-1, normal-2, normal-3, crowd"
     )
     src.add_argument("--net", help="a SUMO network file (.net.xml or .net.xml.gz)")
+    src.add_argument(
+        "--osm",
+        help="an OpenStreetMap extract (.osm or .osm.xml), converted by netconvert and "
+        "cached in --out (docs/own-map.md)",
+    )
     ap.add_argument("--seconds", type=float, default=60.0, help="recorded simulated seconds")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--seeds", help="comma-separated seeds (overrides --seed)")
@@ -61,9 +67,17 @@ def main(argv=None) -> int:
     from acoid_jax.sim.sumo_proc import default_pipeline
 
     try:
-        names = (
-            [args.net] if args.net else [s.strip() for s in args.scenario.split(",") if s.strip()]
-        )
+        if args.osm:
+            from acoid_jax.sim import osm
+
+            osm.check_osm(args.osm)  # converted into --out below, once that is known good
+            names = []
+        else:
+            names = (
+                [args.net]
+                if args.net
+                else [s.strip() for s in args.scenario.split(",") if s.strip()]
+            )
         if args.net and not str(args.net).endswith((".net.xml", ".net.xml.gz")):
             raise SimError(f"--net needs a .net.xml or .net.xml.gz file, got {args.net}")
         for n in names:
@@ -77,6 +91,9 @@ def main(argv=None) -> int:
         if args.seconds <= 0 or args.hz <= 0 or args.workers < 1:
             raise SimError("--seconds, --hz and --workers must be positive")
         check_out_dir(args.out)
+        if args.osm:
+            names = [osm.convert(args.osm, args.out, log=print)]
+            resolve(names[0])
     except SimError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
