@@ -1,20 +1,31 @@
 """The command line of `python -m acoid_jax.sweep` (the sweep itself is `acoid_jax.sweep`).
 
 Inputs: a trained checkpoint and a built dataset (`--checkpoint C --data D`: the
-evaluation split is embedded once, τ chosen on the val split unless `--tau`), or
+evaluation split is embedded once, τ chosen on the val split unless given), or
 precomputed embeddings (`--embeddings E.npz [--val-embeddings V.npz]`). Then either
 
-* a sweep (default): budgets (`--budgets 1:32`) × interactions 1..R (`--rounds 8`) for
-  each policy -> sweep.csv, sweep.json, fig4_heatmap.png (F1, one panel per policy), or
+* a sweep (default): budgets (`--budgets 1:32`, default 1:sharing.k_max) × interactions
+  1..R (R = sharing.rounds) for each policy -> sweep.csv, sweep.json, fig4_heatmap.png
+  (F1, one panel per policy), or
 * a dynamic trace (`--trace synthetic|bps.csv|bps.npy`): pairs in time order (run,
   frame), one per trace frame, budgets from the bandwidth -> trace.csv, trace.json,
   trace.png.
+
+Like every command it takes `--config FILE` and `--section.key value`; the config is the
+checkpoint's (checkpoint mode, its [model] kept) or the defaults (embeddings mode), then
+the file, then the overrides, then the flags below, which only override config values:
+`--rounds` = sharing.rounds, `--tau` = eval.tau, `--method` = eval.matcher, `--scale` =
+eval.scale, `--split` = eval.split. τ, when not given, is chosen on validation at the
+config's operating point (sharing.budget × sharing.rounds, sharing.policy), as
+`python -m acoid_jax.evaluate` does. The resolved config is saved as config.toml beside
+the outputs.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -24,42 +35,37 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from acoid_jax import cli
 from acoid_jax import config as config_lib
 from acoid_jax import evaluate as eval_lib
 from acoid_jax.cli import UserError, enable_compile_cache, entry
 from acoid_jax.metrics import DIRECTIONS
 from acoid_jax.sharing import PairEmbeddings, budgets_from_bandwidth, synthetic_bandwidth
-from acoid_jax.sweep import (
-    SweepResult,
-    load_embeddings,
-    make_sweep_fn,
-    make_trace_fn,
-    parse_budgets,
-    parse_policies,
-)
+from acoid_jax.sweep import SweepResult, make_sweep_fn, make_trace_fn
+from acoid_jax.sweep_inputs import load_embeddings, parse_budgets, parse_policies
 
 DEFAULT_TAU = eval_lib.DEFAULT_TAU
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="python -m acoid_jax.sweep",
-        description="F1/BIS over bandwidth x interactions, or over a dynamic bandwidth trace.",
+    ap = cli.parser(
+        "python -m acoid_jax.sweep",
+        "F1/BIS over bandwidth x interactions, or over a dynamic bandwidth trace.",
     )
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="checkpoint.npz or a training run folder")
     src.add_argument("--embeddings", help="npz with ego_/col_ m, mask, z, obj (precomputed)")
     ap.add_argument("--data", help="dataset folder (manifest.json); with --checkpoint")
-    ap.add_argument("--split", choices=("train", "val", "test"), help="default: eval.split")
+    ap.add_argument("--split", choices=("train", "val", "test"), help="eval.split")
     ap.add_argument("--val-embeddings", help="npz to choose tau on; with --embeddings")
     ap.add_argument("--policy", default="all", help="ours, ours_ne, random, comma list or all")
-    ap.add_argument("--budgets", "--budget", dest="budgets", default="1:32")
-    ap.add_argument("--rounds", type=int, default=8)
-    ap.add_argument("--tau", type=float, help="threshold (default: best F1 on validation)")
-    ap.add_argument("--method", "--matcher", dest="method", choices=("softmax", "sinkhorn"))
     ap.add_argument(
-        "--scale", type=float, default=None, help="inverse temperature on A (default: eval.scale)"
+        "--budgets", "--budget", dest="budgets", help="k per round swept (default: 1:k_max)"
     )
+    ap.add_argument("--rounds", type=int, help="interactions 1..R (sharing.rounds)")
+    ap.add_argument("--tau", type=float, help="threshold (eval.tau; none: best F1 on val)")
+    ap.add_argument("--method", "--matcher", dest="method", choices=("softmax", "sinkhorn"))
+    ap.add_argument("--scale", type=float, help="inverse temperature on A (eval.scale)")
     ap.add_argument("--dustbin", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, default=64, help="pairs per embedding chunk")
@@ -70,6 +76,30 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="runs/sweep")
     ap.add_argument("--no-plot", action="store_true")
     return ap
+
+
+# The flags that are config values: (flag attribute, section, key).
+CONFIG_FLAGS = (
+    ("rounds", "sharing", "rounds"),
+    ("tau", "eval", "tau"),
+    ("method", "eval", "matcher"),
+    ("scale", "eval", "scale"),
+    ("split", "eval", "split"),
+)
+
+
+def resolve_config(args, rest: Sequence[str], base: config_lib.Config | None = None):
+    """base (the checkpoint's, or the defaults) <- --config FILE <- --section.key overrides
+    <- this command's flags; checked. A checkpoint's [model] is kept (with a note)."""
+    cfg = config_lib.resolve(args.config, list(rest), base)
+    if base is not None and cfg.model != base.model:
+        print("note: the model config comes from the checkpoint; ignoring [model]", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, model=base.model)
+    for attr, section, key in CONFIG_FLAGS:
+        value = getattr(args, attr)
+        if value is not None:
+            cfg = config_lib.update(cfg, section, key, value)
+    return config_lib.check(cfg)
 
 
 def _load_trace(spec: str, n_frames: int, seed: int) -> np.ndarray:
@@ -123,9 +153,10 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _run_sweep(args, inp: dict, out: Path) -> int:
     budgets = parse_budgets(args.budgets)
     key = jax.random.key(args.seed)
+    rounds = inp["cfg"].sharing.rounds
     rows, f1 = [], []
     for pol in inp["policies"]:
-        fn = make_sweep_fn(args.rounds, pol, pair_batch=args.pair_batch, **inp["kw"])
+        fn = make_sweep_fn(rounds, pol, pair_batch=args.pair_batch, **inp["kw"])
         res = fn(inp["pairs"], jnp.asarray(budgets, jnp.int32), key, jnp.float32(inp["tau"]))
         rows.extend(_metric_rows(pol, res))
         f1.append(np.asarray(res.metrics.f1[..., 2]))
@@ -144,7 +175,8 @@ def _run_trace(args, inp: dict, out: Path) -> int:
     k_max = min(inp["kw"].get("k_max") or k_slots, k_slots)
     bps = inp["bps"]
     try:
-        tr = budgets_from_bandwidth(bps, fps=args.fps, dim=dim, rounds=args.rounds, k_max=k_max)
+        rounds = inp["cfg"].sharing.rounds
+        tr = budgets_from_bandwidth(bps, fps=args.fps, dim=dim, rounds=rounds, k_max=k_max)
     except ValueError as e:  # negative or non-finite bandwidth, bad --fps
         raise UserError(str(e)) from None
     rows, f1s = [], []
@@ -177,9 +209,15 @@ def _run_trace(args, inp: dict, out: Path) -> int:
 
 
 def _cfg(args, inp: dict) -> dict:
+    """What sweep.json records: the flags with the config's values filled in, the
+    inputs' info, the τ used and the resolved config."""
+    cfg = inp["cfg"]
     d = dict(vars(args))
+    d.update(rounds=cfg.sharing.rounds, tau=cfg.eval.tau, method=cfg.eval.matcher)
+    d.update(scale=cfg.eval.scale, split=cfg.eval.split)
     d.update(inp["info"])
     d["tau_used"] = float(inp["tau"])
+    d["resolved"] = config_lib.to_dict(cfg)
     return d
 
 
@@ -202,56 +240,60 @@ def _choose(val: PairEmbeddings, budgets, policy: str, seed: int, kw: dict, src:
     return float(ch.tau)
 
 
-def _embedding_inputs(args, pols) -> dict:
-    """--embeddings: arrays loaded and checked; τ given, chosen on --val-embeddings at the
-    paper's k = 4 per round (the largest budget if 4 is not swept), or the default."""
+def _sweep_options(cfg: config_lib.Config, dustbin: float) -> dict:
+    """Keyword options of `make_sweep_fn` / `choose_tau` from the config."""
+    match = eval_lib.match_options(cfg.eval.matcher, cfg.eval.scale, dustbin)
+    return dict(k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, **match)
+
+
+def _operating_point(cfg: config_lib.Config) -> list[int]:
+    return [cfg.sharing.budget] * cfg.sharing.rounds
+
+
+def _embedding_inputs(args, rest) -> dict:
+    """--embeddings: arrays loaded and checked; τ from the config (eval.tau / --tau),
+    chosen on --val-embeddings at the config's operating point, or the default."""
     if args.data:
         raise ValueError("--data goes with --checkpoint, not --embeddings")
-    inp = dict(pairs=load_embeddings(args.embeddings), val=None, tau=args.tau)
-    inp["kw"] = eval_lib.match_options(
-        args.method or "softmax", 10.0 if args.scale is None else args.scale, args.dustbin
-    )
-    inp["info"] = dict(tau_source="given" if args.tau is not None else "default")
-    if args.tau is None and args.val_embeddings:
-        budgets = parse_budgets(args.budgets)
-        k = 4 if 4 in budgets else max(budgets)
-        inp.update(val=load_embeddings(args.val_embeddings), point=[k] * args.rounds)
-        inp["val_policy"], inp["info"]["tau_source"] = pols[0], "val-embeddings"
+    cfg = resolve_config(args, rest)
+    tau = cfg.eval.tau
+    inp = dict(cfg=cfg, pairs=load_embeddings(args.embeddings), val=None, tau=tau)
+    inp["kw"] = _sweep_options(cfg, args.dustbin)
+    inp["info"] = dict(tau_source="config" if tau is not None else "default")
+    if tau is None and args.val_embeddings:
+        inp.update(val=load_embeddings(args.val_embeddings), point=_operating_point(cfg))
+        inp["val_policy"], inp["info"]["tau_source"] = cfg.sharing.policy, "val-embeddings"
     if inp["tau"] is None and inp["val"] is None:
         inp["tau"] = DEFAULT_TAU
     return inp
 
 
-def _checkpoint_inputs(args) -> dict:
+def _checkpoint_inputs(args, rest) -> dict:
     """--checkpoint/--data: params, config and splits loaded and checked (nothing run)."""
     if not args.data:
         raise ValueError("--checkpoint needs --data DATASET_FOLDER")
-    params, cfg, meta = eval_lib.load_checkpoint(args.checkpoint)
-    split = args.split or cfg.eval.split
-    tau = args.tau if args.tau is not None else cfg.eval.tau
+    params, ck_cfg, meta = eval_lib.load_checkpoint(args.checkpoint)
+    cfg = resolve_config(args, rest, ck_cfg)
+    split, tau = cfg.eval.split, cfg.eval.tau
     names = [split] + (["val"] if tau is None else [])
     splits, _ = eval_lib.load_eval_splits(args.data, names, meta, args.checkpoint)
     data = splits[split]
     if args.trace:  # one pair per trace frame, in time order
         data = data.take(np.lexsort((np.asarray(data.step), np.asarray(data.run))))
-    match = eval_lib.match_options(
-        args.method or cfg.eval.matcher,
-        cfg.eval.scale if args.scale is None else args.scale,
-        args.dustbin,
-    )
     sections = config_lib.to_dict(cfg)
     return dict(
+        cfg=cfg,
         params=params,
         model_cfg=cfg.model,
         data=data,
         val=splits.get("val") if tau is None else None,
         tau=tau,
-        kw=dict(k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, **match),
-        # τ at the checkpoint config's operating point and policy, as `evaluate` does
-        point=[cfg.sharing.budget] * cfg.sharing.rounds,
+        kw=_sweep_options(cfg, args.dustbin),
+        # τ at the config's operating point and policy, as `evaluate` does
+        point=_operating_point(cfg),
         val_policy=cfg.sharing.policy,
         info=dict(
-            tau_source="given" if tau is not None else "val",
+            tau_source="config" if tau is not None else "val",
             split_used=split,
             pairs=data.size,
             checkpoint_step=meta.get("step"),
@@ -261,21 +303,24 @@ def _checkpoint_inputs(args) -> dict:
     )
 
 
-def load_inputs(args) -> dict:
+def load_inputs(args, rest: Sequence[str] = ()) -> dict:
     """Everything the user gave, checked, then embedded (checkpoint mode) and τ resolved:
-    {pairs, policies, kw (sweep options), tau, info}. Input errors are user errors (one
-    line, exit 2); nothing is computed before every input has been read."""
+    {cfg, pairs, policies, kw (sweep options), tau, info}; `args.budgets` gets its
+    default. Input errors are user errors (one line, exit 2); nothing is computed before
+    every input has been read."""
     try:
-        if args.rounds < 1 or args.window < 1 or args.batch < 1:
+        if (args.rounds is not None and args.rounds < 1) or args.window < 1 or args.batch < 1:
             raise ValueError("--rounds, --window and --batch must be >= 1")
-        if args.trace is None:
-            parse_budgets(args.budgets)  # fail before any embedding work
+        if args.trace is None and args.budgets is not None:
+            parse_budgets(args.budgets)  # fail before any loading
         pols = parse_policies(args.policy)
-        inp = _checkpoint_inputs(args) if args.checkpoint else _embedding_inputs(args, pols)
+        inp = _checkpoint_inputs(args, rest) if args.checkpoint else _embedding_inputs(args, rest)
+        if args.budgets is None:
+            args.budgets = f"1:{inp['cfg'].sharing.k_max}"
         if args.trace:  # read the trace before any embedding work
             n = inp["data"].size if "data" in inp else int(inp["pairs"].ego.m.shape[0])
             inp["bps"] = _load_trace(args.trace, n, args.seed)
-    except ValueError as e:
+    except ValueError as e:  # ConfigError is one too
         raise UserError(str(e)) from None
     inp["policies"] = pols
     if "params" in inp:
@@ -292,13 +337,18 @@ def load_inputs(args) -> dict:
 @entry
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        args = _parser().parse_args(argv)
+        args, rest = _parser().parse_known_args(argv)
     except SystemExit as e:  # argparse printed its message (or --help); return, don't exit
         return int(e.code or 0)
     enable_compile_cache()
-    inp = load_inputs(args)
-    out = Path(args.out)
+    inp = load_inputs(args, rest)
+    out = cli.check_out_dir(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(config_lib.dumps(inp["cfg"]))
     if args.trace:
         return _run_trace(args, inp, out)
     return _run_sweep(args, inp, out)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

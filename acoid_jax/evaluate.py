@@ -43,13 +43,8 @@ from acoid_jax.cli import UserError
 from acoid_jax.matching import ThresholdChoice
 from acoid_jax.metrics import DIRECTIONS
 from acoid_jax.sharing import LAMBDA, POLICIES, Embeddings, PairEmbeddings, budgets_from_list
-from acoid_jax.sweep import (
-    load_embeddings,
-    make_sweep_fn,
-    parse_budgets,
-    parse_policies,
-    validation_threshold,
-)
+from acoid_jax.sweep import make_sweep_fn, validation_threshold
+from acoid_jax.sweep_inputs import load_embeddings, parse_budgets, parse_policies
 
 FIELDS = ("precision", "recall", "f1", "bis", "covis_precision", "covis_recall", "sent_per_pair")
 DEFAULT_TAU = 0.1  # --embeddings without validation data and without --tau

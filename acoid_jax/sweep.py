@@ -6,29 +6,25 @@ the protocol's `lax.scan` (the sets after every round are kept). `make_sweep_fn`
 it jitted; budgets and τ are traced, so every budget list of one length shares one
 compiled program. The embeddings do not depend on the budget and are computed once per
 pair by the caller (`evaluate.embed_split` from a checkpoint and a dataset, or
-`embeddings_from_arrays` / `load_embeddings` from precomputed arrays).
+`sweep_inputs.load_embeddings` from a precomputed .npz).
 
-CLI (`acoid_jax._sweep_cli`, run as `python -m acoid_jax.sweep`):
+This module is pure core: JAX over arrays, no files, no command line. The command
+`python -m acoid_jax.sweep` lives in `acoid_jax._sweep_cli` (imported only when this
+file runs as a script, so imports run one way: core <- library <- commands):
 
     python -m acoid_jax.sweep --checkpoint RUN/checkpoint.npz --data DATASET \\
         --policy all --budgets 1:32 --rounds 8 --out runs/sweep
     python -m acoid_jax.sweep --checkpoint RUN --data DATASET --trace synthetic --rounds 3
     python -m acoid_jax.sweep --embeddings E.npz --policy ours,random --tau 0.1
-
-E.npz holds ego_m [P,O,D], ego_mask [P,O], ego_z [P,D], ego_obj [P,O] and the same with
-the col_ prefix.
 """
 
 from __future__ import annotations
 
-import zipfile
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from acoid_jax.matching import Match, ThresholdChoice, choose_threshold, coid
 from acoid_jax.metrics import (
@@ -43,13 +39,10 @@ from acoid_jax.metrics import (
 from acoid_jax.sharing import (
     LAMBDA,
     POLICIES,
-    Embeddings,
     PairEmbeddings,
     pair_geometry,
     share_from_geometry,
 )
-
-ARRAY_NAMES = tuple(f"{s}_{f}" for s in ("ego", "col") for f in ("m", "mask", "z", "obj"))
 
 
 class SweepResult(NamedTuple):
@@ -263,95 +256,9 @@ def validation_threshold(pairs, budgets, policy, key, taus=None, **kw) -> Thresh
     return choose_threshold(prob, correct, n_gt, taus)
 
 
-# --------------------------------------------------------------------------- inputs
-
-
-def embeddings_from_arrays(
-    ego_m, ego_mask, ego_z, ego_obj, col_m, col_mask, col_z, col_obj
-) -> PairEmbeddings:
-    """Validate host arrays `m [P,O,D]`, `mask [P,O]`, `z [P,D]`, `obj [P,O]` per side and
-    return a batched PairEmbeddings. Raises ValueError with one clear message."""
-    sides = []
-    for name, (m, mask, z, obj) in (
-        ("ego", (ego_m, ego_mask, ego_z, ego_obj)),
-        ("col", (col_m, col_mask, col_z, col_obj)),
-    ):
-        m, mask, z, obj = (np.asarray(x) for x in (m, mask, z, obj))
-        if m.ndim != 3:
-            raise ValueError(f"{name}_m must be [P, O, D], got shape {m.shape}")
-        p, o, d = m.shape
-        for arr, nm, shape in ((mask, "mask", (p, o)), (z, "z", (p, d)), (obj, "obj", (p, o))):
-            if arr.shape != shape:
-                raise ValueError(f"{name}_{nm} must have shape {shape}, got {arr.shape}")
-        if not np.issubdtype(m.dtype, np.floating) or not np.isfinite(m).all():
-            raise ValueError(f"{name}_m must be finite floats")
-        if not np.isfinite(np.asarray(z, np.float64)).all():
-            raise ValueError(f"{name}_z must be finite")
-        if not np.issubdtype(obj.dtype, np.integer):
-            raise ValueError(f"{name}_obj must be integers (-1 = none), got {obj.dtype}")
-        sides.append(
-            Embeddings(
-                m=jnp.asarray(m, jnp.float32),
-                mask=jnp.asarray(mask.astype(bool)),
-                z=jnp.asarray(z, jnp.float32),
-                obj=jnp.asarray(np.where(mask.astype(bool), obj, -1), jnp.int32),
-            )
-        )
-    ego, col = sides
-    if ego.m.shape != col.m.shape:
-        raise ValueError(f"ego_m {ego.m.shape} and col_m {col.m.shape} must have equal shapes")
-    return PairEmbeddings(ego=ego, col=col)
-
-
-def load_embeddings(path) -> PairEmbeddings:
-    """Read an .npz with the arrays of ARRAY_NAMES; ValueError on anything wrong."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"embeddings file not found: {path}")
-    try:
-        with np.load(path) as f:
-            missing = [n for n in ARRAY_NAMES if n not in f.files]
-            if missing:
-                raise ValueError(f"{path} lacks arrays {missing} (needs {list(ARRAY_NAMES)})")
-            arrays = {n: f[n] for n in ARRAY_NAMES}
-    except (OSError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"cannot read {path} as .npz: {e}") from None
-    return embeddings_from_arrays(**arrays)
-
-
-def parse_budgets(spec: str) -> list[int]:
-    """'1:32' (inclusive), '1:32:2', '4' or '1,2,4,8' -> a list of non-negative ints."""
-    try:
-        if ":" in spec:
-            parts = [int(x) for x in spec.split(":")]
-            if len(parts) not in (2, 3):
-                raise ValueError
-            lo, hi, step = parts[0], parts[1], parts[2] if len(parts) == 3 else 1
-            if step <= 0 or hi < lo:
-                raise ValueError
-            out = list(range(lo, hi + 1, step))
-        else:
-            out = [int(x) for x in spec.split(",")]
-    except ValueError:
-        raise ValueError(
-            f"bad budget spec {spec!r}: use '1:32', '1:32:2', '4' or '1,2,4'"
-        ) from None
-    if not out or min(out) < 0:
-        raise ValueError(f"budgets must be non-negative, got {spec!r}")
-    return out
-
-
-def parse_policies(spec: str) -> list[str]:
-    """'ours', 'ours,random' or 'all' -> a list of policy names (ValueError otherwise)."""
-    pols = list(POLICIES) if spec == "all" else [p.strip() for p in spec.split(",")]
-    bad = [p for p in pols if p not in POLICIES]
-    if bad or not pols:
-        raise ValueError(f"unknown policy {bad}; choose from {POLICIES} or 'all'")
-    return pols
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m acoid_jax.sweep`; the CLI lives in `acoid_jax._sweep_cli`."""
+    """The sweep command, for callers that still reach it here; it lives in
+    `acoid_jax._sweep_cli.main` (imported on call, so no import-time cycle)."""
     from acoid_jax._sweep_cli import main as cli_main
 
     return cli_main(argv)

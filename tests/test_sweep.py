@@ -7,17 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from acoid_jax import _sweep_cli as sweep_cli
 from acoid_jax import evaluate
-from acoid_jax import sweep as sweep_mod
 from acoid_jax.metrics import PairCounts, pair_counts, summarize
 from acoid_jax.sharing import budgets_from_bandwidth, share
-from acoid_jax.sweep import (
-    ARRAY_NAMES,
-    embeddings_from_arrays,
-    make_sweep_fn,
-    make_trace_fn,
-    sweep_embeddings,
-)
+from acoid_jax.sweep import make_sweep_fn, make_trace_fn, sweep_embeddings
+from acoid_jax.sweep_inputs import ARRAY_NAMES, embeddings_from_arrays
 
 
 def _random_arrays(seed, p=6, o=6, d=4, n_obj=8):
@@ -169,7 +164,7 @@ def test_sweep_cli_writes_csv_json(tmp_path):
     emb = _write(tmp_path, _random_arrays(3))
     out = tmp_path / "out"
     args = ["--embeddings", emb, "--budgets", "1:3", "--rounds", "2", "--out", str(out)]
-    rc = sweep_mod.main([*args, "--policy", "ours,random", "--no-plot"])
+    rc = sweep_cli.main([*args, "--policy", "ours,random", "--no-plot"])
     assert rc == 0
     rows = (out / "sweep.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 3 * 2 * 3  # header + policies x budgets x rounds x directions
@@ -182,10 +177,10 @@ def test_sweep_cli_trace_and_plots(tmp_path):
     emb = _write(tmp_path, _random_arrays(4, p=12))
     out = tmp_path / "o"
     base = ["--embeddings", emb, "--rounds", "2", "--out", str(out)]
-    assert sweep_mod.main([*base, "--budgets", "1:2", "--policy", "all"]) == 0
+    assert sweep_cli.main([*base, "--budgets", "1:2", "--policy", "all"]) == 0
     assert (out / "fig4_heatmap.png").stat().st_size > 0
     trace = ["--trace", "synthetic", "--window", "3", "--policy", "ours", "--tau", "0.1"]
-    assert sweep_mod.main([*base, *trace]) == 0
+    assert sweep_cli.main([*base, *trace]) == 0
     assert (out / "trace.png").stat().st_size > 0
     assert len((out / "trace.csv").read_text().splitlines()) == 13
 
@@ -224,7 +219,7 @@ def test_cli_bad_input_one_message_exit_2(tmp_path, capsys, mutate, extra, msg):
     if mutate == "corrupt":
         path.write_bytes(b"PK\x03\x04 not really a zip")
     args = ["--embeddings", str(path), "--out", str(tmp_path / "o"), "--no-plot", *extra]
-    assert sweep_mod.main(args) == 2
+    assert sweep_cli.main(args) == 2
     err = capsys.readouterr().err
     assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
