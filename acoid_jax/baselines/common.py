@@ -157,16 +157,51 @@ def normal(key: Array, shape: tuple[int, ...]) -> Array:
     return jax.random.normal(key, (math.prod(shape),), jnp.float32).reshape(shape)
 
 
+INITS = ("glorot", "pyg")
+
+
 def dense_init(key: Array, fan_in: int, fan_out: int) -> dict[str, Array]:
     """Glorot-uniform dense layer {"w": [fan_in, fan_out], "b": [fan_out]} (as nn.dense_init)."""
     a = math.sqrt(6.0 / (fan_in + fan_out))
     return {"w": uniform(key, (fan_in, fan_out), -a, a), "b": jnp.zeros((fan_out,), jnp.float32)}
 
 
-def spline_conv_init(key: Array, c_in: int, c_out: int, p: int) -> dict[str, Array]:
-    """SplineConv weights: kernel [P, C_in, C_out], root [C_in, C_out], bias [C_out];
-    Glorot-uniform per kernel weight and root."""
+def torch_linear_init(key: Array, fan_in: int, fan_out: int) -> dict[str, Array]:
+    """`torch.nn.Linear`'s default init in our layout: w [fan_in, fan_out] and b [fan_out]
+    both U(±1/sqrt(fan_in)) (kaiming-uniform with a = sqrt(5)). DGMC's final linear of
+    every SplineCNN and its consensus MLP are such layers."""
+    k_w, k_b = jax.random.split(key)
+    a = 1.0 / math.sqrt(fan_in)
+    return {"w": uniform(k_w, (fan_in, fan_out), -a, a), "b": uniform(k_b, (fan_out,), -a, a)}
+
+
+def linear_init(key: Array, fan_in: int, fan_out: int, init: str = "glorot") -> dict[str, Array]:
+    """A dense layer drawn as `init` says: "glorot" (`dense_init`) or "pyg" (torch's)."""
+    _check_init(init)
+    return (torch_linear_init if init == "pyg" else dense_init)(key, fan_in, fan_out)
+
+
+def _check_init(init: str) -> None:
+    if init not in INITS:
+        raise ValueError(f"unknown init {init!r}; allowed: {', '.join(INITS)}")
+
+
+def spline_conv_init(
+    key: Array, c_in: int, c_out: int, p: int, init: str = "glorot"
+) -> dict[str, Array]:
+    """SplineConv weights: kernel [P, C_in, C_out], root [C_in, C_out], bias [C_out] = 0.
+
+    init="glorot": Glorot-uniform per kernel weight and root (fan C_in + C_out).
+    init="pyg": PyG's `SplineConv.reset_parameters`: kernel U(±1/sqrt(P C_in)), root
+    U(±1/sqrt(C_in)) (its root `Linear(weight_initializer="uniform")`). At P = 25,
+    C_in = C_out = 64 the Glorot kernel is 8.7x wider.
+    """
+    _check_init(init)
     k_w, k_r = jax.random.split(key)
+    if init == "pyg":
+        a_w, a_r = 1.0 / math.sqrt(p * c_in), 1.0 / math.sqrt(c_in)
+        w, root = uniform(k_w, (p, c_in, c_out), -a_w, a_w), uniform(k_r, (c_in, c_out), -a_r, a_r)
+        return {"w": w, "root": root, "b": jnp.zeros((c_out,), jnp.float32)}
     a = math.sqrt(6.0 / (c_in + c_out))
     root = dense_init(k_r, c_in, c_out)
     return {"w": uniform(k_w, (p, c_in, c_out), -a, a), "root": root["w"], "b": root["b"]}
@@ -183,17 +218,19 @@ def spline_conv(params: dict[str, Array], x: Array, geom: Geometry) -> Array:
 
 
 def spline_net_init(
-    key: Array, c_in: int, width: int, layers: int, p: int, *, cat: bool
+    key: Array, c_in: int, width: int, layers: int, p: int, *, cat: bool, init: str = "glorot"
 ) -> dict[str, Any]:
     """DGMC's `SplineCNN(c_in, width, dim, layers, cat, lin=True)`: `layers` SplineConvs
-    with ReLU, optionally the concatenation [x, h_1, ..., h_L], then a final linear."""
+    with ReLU, optionally the concatenation [x, h_1, ..., h_L], then a final linear.
+    init: "glorot" (every layer Glorot-uniform) or "pyg" (PyG's SplineConv and torch's
+    Linear defaults, as the reference draws them)."""
     keys = jax.random.split(key, layers + 1)
     convs, c = [], c_in
     for l in range(layers):
-        convs.append(spline_conv_init(keys[l], c, width, p))
+        convs.append(spline_conv_init(keys[l], c, width, p, init))
         c = width
     final_in = c_in + layers * width if cat else width
-    return {"convs": convs, "final": dense_init(keys[-1], final_in, width)}
+    return {"convs": convs, "final": linear_init(keys[-1], final_in, width, init)}
 
 
 def spline_net(

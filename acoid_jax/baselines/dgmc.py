@@ -12,6 +12,10 @@ node, which is our column distribution over ego nodes for every received node).
         Ŝ_{l+1} = Ŝ_l + MLP(d_ij)                    (masked to valid (i, j))
     S_L = softmax(Ŝ_L);   loss = NLL(S_0) + NLL(S_L)
 
+Agreement with the published code (rusty1s/deep-graph-matching-consensus on PyG's
+SplineConv) on copied weights is tested in tests/test_dgmc_reference.py; the defaults
+(init, test-time L, one training direction) are the reference's, see docs/baselines.md.
+
 Bandwidth: ψ1 of the collaborator runs on its whole current frame (it embeds locally and
 sends the embeddings of the query nodes); the consensus needs G_s's structure at the ego,
 so the query nodes' positions in the sender's own frame travel with them and ψ2 runs on
@@ -37,18 +41,23 @@ class Config:
     rnd_dim: int = 16  # random indicator channels r = ψ2 width (reference: 32-128; CPU cost)
     psi2_layers: int = 2  # SplineConv layers of ψ2 (DGMC: 2, cat=True, no dropout)
     train_steps: int = 10  # consensus iterations L in training (DGMC: 10)
-    test_steps: int = 20  # ... in evaluation (DGMC: 20)
-    both_directions: bool = True  # train on col->ego and ego->col of every pair
+    test_steps: int = 10  # ... in evaluation (DGMC's examples: the same 10)
+    both_directions: bool = False  # also train ego->col (the reference: source->target only)
+    init: str = "pyg"  # "pyg": PyG SplineConv / torch Linear draws (reference); "glorot"
 
 
 def init(key: Array, cfg: Config, feat_dim: int) -> dict:
+    """ψ1 params as `gcn_gm.init` lays them out ({"net": ...}), ψ2, the consensus MLP;
+    drawn as `cfg.init` says (with "glorot", ψ1 is exactly `gcn_gm.init(k1, ...)`)."""
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    p = common.n_basis(cfg.psi1.pseudo, cfg.psi1.kernel_size)
+    c = cfg.psi1
+    p = common.n_basis(c.pseudo, c.kernel_size)
     r = cfg.rnd_dim
+    net = common.spline_net_init(k1, feat_dim, c.width, c.layers, p, cat=c.cat, init=cfg.init)
     return {
-        "psi1": gcn_gm.init(k1, cfg.psi1, feat_dim),
-        "psi2": common.spline_net_init(k2, r, r, cfg.psi2_layers, p, cat=True),
-        "mlp": [common.dense_init(k3, r, r), common.dense_init(k4, r, 1)],
+        "psi1": {"net": net},
+        "psi2": common.spline_net_init(k2, r, r, cfg.psi2_layers, p, cat=True, init=cfg.init),
+        "mlp": [common.linear_init(k3, r, r, cfg.init), common.linear_init(k4, r, 1, cfg.init)],
     }
 
 
@@ -116,30 +125,55 @@ def _noise(key: Array, steps: int, o: int, cfg: Config) -> Array:
     return common.normal(key, (steps, o, cfg.rnd_dim))
 
 
-def _nll_pair(s0: Array, sl: Array, tgt_mask: Array, corr: Array, cfg: Config) -> Array:
-    """NLL(S_0) + NLL(S_L) for logits with target rows [O_t, O_s], truth corr [O_t, O_s]."""
-    total = common.match_nll(common.column_log_probs(s0, tgt_mask), corr)
-    if cfg.train_steps > 0:
-        total = total + common.match_nll(common.column_log_probs(sl, tgt_mask), corr)
-    return total
+def _nll_sum(s0: Array, sl: Array, tgt_mask: Array, corr: Array, cfg: Config) -> Array:
+    """Σ over the true matches of -log S_0 - log S_L, logits with target rows
+    [O_t, O_s], truth corr [O_t, O_s] (DGMC's `loss(S_0) + loss(S_L)` before the mean)."""
+
+    def nll(logits):
+        return -jnp.sum(jnp.where(corr, common.column_log_probs(logits, tgt_mask), 0.0))
+
+    return nll(s0) + nll(sl) if cfg.train_steps > 0 else nll(s0)
 
 
-def loss(params: dict, pair: Pair, cfg: Config, *, key: Array) -> Array:
-    """NLL(S_0) + NLL(S_L) with L = train_steps; every valid node is received. With
-    `both_directions`, the mean over both directions, ψ1 computed once for both."""
+def loss_parts(
+    params: dict, pair: Pair, cfg: Config, *, key: Array, noise: Array | None = None
+) -> Array:
+    """[2]: (Σ NLL of the true matches of S_0 and S_L, number of true matches), every
+    valid node received; with `both_directions` both directions' sums and counts added.
+
+    The reference's batch loss (NLL averaged over all matches of the batch) is
+    Σ_pairs parts[0] / Σ_pairs parts[1]; `loss` is the per-pair ratio. noise: the random
+    indicators, [L, O_col, r] (or [2, L, O, r] with `both_directions`, O_col = O_ego);
+    drawn from `key` when None. key also draws ψ1's training dropout.
+    """
     k_drop, k_a, k_b = jax.random.split(key, 3)
     ego, col = common.current_frame(pair.ego), common.current_frame(pair.collab)
     corr = common.true_matches(pair)  # [O_ego, O_col]
+    n = jnp.sum(corr).astype(jnp.float32)
     s0 = gcn_gm.logits(params["psi1"], pair, cfg.psi1, key=k_drop)  # [O_ego, O_col]
     o_ego, o_col = ego.mask.shape[0], col.mask.shape[0]
+    if noise is None:
+        noise_a = _noise(k_a, cfg.train_steps, o_col, cfg)
+        noise_b = _noise(k_b, cfg.train_steps, o_ego, cfg) if cfg.both_directions else None
+    else:
+        noise_a, noise_b = (noise[0], noise[1]) if cfg.both_directions else (noise, None)
     # the ego receives: source = collaborator
-    sl = refine(params, s0.T, col, ego, cfg, _noise(k_a, cfg.train_steps, o_col, cfg)).T
-    total = _nll_pair(s0, sl, ego.mask, corr, cfg)
+    sl = refine(params, s0.T, col, ego, cfg, noise_a).T
+    total = _nll_sum(s0, sl, ego.mask, corr, cfg)
     if not cfg.both_directions:
-        return total
+        return jnp.stack([total, n])
     # the collaborator receives: source = ego
-    sl_b = refine(params, s0, ego, col, cfg, _noise(k_b, cfg.train_steps, o_ego, cfg)).T
-    return 0.5 * (total + _nll_pair(s0.T, sl_b, col.mask, corr.T, cfg))
+    sl_b = refine(params, s0, ego, col, cfg, noise_b).T
+    return jnp.stack([total + _nll_sum(s0.T, sl_b, col.mask, corr.T, cfg), 2.0 * n])
+
+
+def loss(params: dict, pair: Pair, cfg: Config, *, key: Array) -> Array:
+    """NLL(S_0) + NLL(S_L) with L = train_steps, each the mean over the pair's true
+    matches (0 without any); every valid node is received. With `both_directions`, the
+    mean over both directions, ψ1 computed once for both. See `loss_parts` for the
+    reference's weighting (the mean over every match of a batch)."""
+    total, n = loss_parts(params, pair, cfg, key=key)
+    return total / jnp.maximum(n, 1.0)
 
 
 def probs_given_noise(
