@@ -1,9 +1,14 @@
-"""The ``/scene`` channel in Foxglove's ``foxglove.SceneUpdate`` JSON layout.
+"""Foxglove's ``foxglove.SceneUpdate`` and ``foxglove.FrameTransforms`` JSON schemas and
+message builders (the simulation's ``/scene`` channel, the evaluation scene of
+``acoid_jax.io.coid_scene``).
 
 Foxglove recognises a JSON channel by the schema name, with schema encoding
 ``jsonschema`` and message encoding ``json``. The official schema files live in the npm
-package ``@foxglove/schemas``; these documents follow its published field layout. Every
-array field of a SceneEntity is required, so the builder always emits them (empty).
+package ``@foxglove/schemas`` (never a dependency here); the documents below are those
+of version 2.1.0 structurally, key for key (titles, types, ``required`` lists, the
+``oneOf``/``const`` enums, the unsigned ``time`` and the ``base64`` bytes field), less the
+``description`` / ``$comment`` texts; ``tests/test_coid_scene.py`` pins them by hash.
+Every array field of a SceneEntity is required, so the builder always emits them (empty).
 """
 
 from __future__ import annotations
@@ -17,10 +22,12 @@ from acoid_jax.io import jsontext
 
 
 def _o(props: dict, title: str | None = None) -> dict:
-    out = {"type": "object", "properties": props, "required": list(props)}
-    if title:
-        out["title"] = title
-    return out
+    out = {"title": title} if title else {}
+    return out | {"type": "object", "properties": props, "required": list(props)}
+
+
+def _enum(title: str, *names: str) -> dict:
+    return {"title": title, "oneOf": [{"title": n, "const": i} for i, n in enumerate(names)]}
 
 
 def _a(items: dict) -> dict:
@@ -28,8 +35,14 @@ def _a(items: dict) -> dict:
 
 
 _N, _I, _S, _B = {"type": "number"}, {"type": "integer"}, {"type": "string"}, {"type": "boolean"}
-TIME = _o({"sec": _I, "nsec": _I}, "foxglove.Time")
-DURATION = _o({"sec": _I, "nsec": _I}, "foxglove.Duration")
+_U = {"type": "integer", "minimum": 0}  # uint32
+_NSEC = {"type": "integer", "minimum": 0, "maximum": 999_999_999}
+TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": _NSEC},
+}
+DURATION = {"type": "object", "title": "duration", "properties": {"sec": _I, "nsec": _NSEC}}
 VECTOR3 = _o({"x": _N, "y": _N, "z": _N}, "foxglove.Vector3")
 POINT3 = _o({"x": _N, "y": _N, "z": _N}, "foxglove.Point3")
 QUATERNION = _o({"x": _N, "y": _N, "z": _N, "w": _N}, "foxglove.Quaternion")
@@ -55,19 +68,19 @@ CYLINDER = _o(
 )
 LINE = _o(
     {
-        "type": {"type": "integer", "enum": [0, 1, 2]},  # LINE_STRIP, LINE_LOOP, LINE_LIST
+        "type": _enum("foxglove.LineType", "LINE_STRIP", "LINE_LOOP", "LINE_LIST"),
         "pose": POSE,
         "thickness": _N,
         "scale_invariant": _B,
         "points": _a(POINT3),
         "color": COLOR,
         "colors": _a(COLOR),
-        "indices": _a(_I),
+        "indices": _a(_U),
     },
     "foxglove.LinePrimitive",
 )
 TRIANGLES = _o(
-    {"pose": POSE, "points": _a(POINT3), "color": COLOR, "colors": _a(COLOR), "indices": _a(_I)},
+    {"pose": POSE, "points": _a(POINT3), "color": COLOR, "colors": _a(COLOR), "indices": _a(_U)},
     "foxglove.TriangleListPrimitive",
 )
 TEXT = _o(
@@ -89,7 +102,7 @@ MODEL = _o(
         "override_color": _B,
         "url": _S,
         "media_type": _S,
-        "data": _S,  # bytes, base64 in JSON
+        "data": {"type": "string", "contentEncoding": "base64"},  # bytes
     },
     "foxglove.ModelPrimitive",
 )
@@ -113,12 +126,31 @@ ENTITY = _o(
     "foxglove.SceneEntity",
 )
 DELETION = _o(
-    {"timestamp": TIME, "type": {"type": "integer", "enum": [0, 1]}, "id": _S},
+    {
+        "timestamp": TIME,
+        "type": _enum("foxglove.SceneEntityDeletionType", "MATCHING_ID", "ALL"),
+        "id": _S,
+    },
     "foxglove.SceneEntityDeletion",
 )
 SCENE_UPDATE_SCHEMA = _o(
     {"deletions": _a(DELETION), "entities": _a(ENTITY)}, "foxglove.SceneUpdate"
 )
+FRAME_TRANSFORM = _o(
+    {
+        "timestamp": TIME,
+        "parent_frame_id": _S,
+        "child_frame_id": _S,
+        "translation": VECTOR3,
+        "rotation": QUATERNION,
+    },
+    "foxglove.FrameTransform",
+)
+FRAME_TRANSFORMS_SCHEMA = _o({"transforms": _a(FRAME_TRANSFORM)}, "foxglove.FrameTransforms")
+SCHEMAS = {
+    "foxglove.SceneUpdate": SCENE_UPDATE_SCHEMA,
+    "foxglove.FrameTransforms": FRAME_TRANSFORMS_SCHEMA,
+}
 
 
 def stamp(ns: int) -> dict:
