@@ -226,28 +226,27 @@ def _stack(pairs: list[Pair]) -> Pair:
     return jax.tree_util.tree_map(lambda *a: np.stack(a), *pairs)
 
 
-def _to_pyg(graphs: list[STGraph], feats: list[np.ndarray] | None = None):
+def _to_pyg(graphs: list[STGraph], feats=None, pseudo: str = "cartesian"):
     """The current frames as one batched PyG graph: valid nodes in slot order, the
-    radius graph (i != j, ‖p_j − p_i‖ <= RADIUS), PyG's `Cartesian(max_value=RADIUS)`."""
-    xs, poss, eis, batch, start = [], [], [], [], 0
+    radius graph (i != j, ‖p_j − p_i‖ <= RADIUS), and PyG's `Cartesian` applied to each
+    graph alone (as a dataset transform is): `max_value=RADIUS` for our "cartesian", its
+    default per-graph maximum for "cartesian_max"."""
+    cart = T.Cartesian(max_value=RADIUS if pseudo == "cartesian" else None, cat=False)
+    xs, attrs, eis, batch, start = [], [], [], [], 0
     for b, g in enumerate(graphs):
         valid = np.flatnonzero(g.mask[-1])
-        pos = g.pos[-1, valid, :2].astype(np.float64)
+        pos = g.pos[-1, valid, :2]
         dist = np.linalg.norm(pos[None, :, :] - pos[:, None, :], axis=-1)
         tgt, src = np.nonzero((dist <= RADIUS) & ~np.eye(len(valid), dtype=bool))
-        eis.append(np.stack([src, tgt]) + start)  # row = source j, col = target i
-        x = g.feat[-1, valid] if feats is None else feats[b][valid]
-        xs.append(x)
-        poss.append(pos)
-        batch.append(np.full(len(valid), b))
+        ei = torch.tensor(np.stack([src, tgt]), dtype=torch.long)  # row = source j
+        one = cart(Data(pos=torch.tensor(pos), edge_index=ei, num_nodes=len(valid)))
+        attrs.append(one.edge_attr.reshape(-1, 2))
+        eis.append(ei + start)
+        xs.append(torch.tensor(g.feat[-1, valid] if feats is None else feats[b][valid]))
+        batch.append(torch.full((len(valid),), b))
         start += len(valid)
-    data = Data(
-        x=torch.tensor(np.concatenate(xs), dtype=torch.float32),
-        pos=torch.tensor(np.concatenate(poss), dtype=torch.float32),
-        edge_index=torch.tensor(np.concatenate(eis, 1), dtype=torch.long),
-        batch=torch.tensor(np.concatenate(batch), dtype=torch.long),
-    )
-    return T.Cartesian(norm=True, max_value=RADIUS, cat=False)(data)
+    x, attr = torch.cat(xs), torch.cat(attrs).float()
+    return Data(x=x, edge_index=torch.cat(eis, 1), edge_attr=attr, batch=torch.cat(batch))
 
 
 # ----------------------------------------------------------------------------------
@@ -346,9 +345,11 @@ def _close(ours, ref, what: str) -> float:
 # The comparisons.
 
 
-def test_psi1_and_psi2_agree_on_copied_weights(setup):
+@pytest.mark.parametrize("pseudo", ["cartesian", "cartesian_max"])
+def test_psi1_and_psi2_agree_on_copied_weights(setup, pseudo):
     pairs, params, noise, ref = setup
     batch = _stack(pairs)
+    psi1 = dataclasses.replace(PSI1, pseudo=pseudo)
     r_in = np.random.default_rng(5).normal(size=(B, O, CFG.rnd_dim)).astype(np.float32)
 
     @jax.jit
@@ -356,9 +357,9 @@ def test_psi1_and_psi2_agree_on_copied_weights(setup):
     def ours(g, r):
         frame = common.current_frame(g)
         geom = common.geometry(
-            frame.pos, frame.mask, pseudo="cartesian", radius=RADIUS, kernel_size=KSIZE
+            frame.pos, frame.mask, pseudo=pseudo, radius=RADIUS, kernel_size=KSIZE
         )
-        h1 = gcn_gm.embed(params["psi1"], frame, PSI1)
+        h1 = gcn_gm.embed(params["psi1"], frame, psi1)
         h2 = common.spline_net(params["psi2"], r, geom, frame.mask, cat=True)
         return h1, h2, h1 * ~frame.mask[:, None], h2 * ~frame.mask[:, None]
 
@@ -366,8 +367,8 @@ def test_psi1_and_psi2_agree_on_copied_weights(setup):
         graphs = [getattr(p, side) for p in pairs]
         h1, h2, pad1, pad2 = (np.asarray(a) for a in ours(getattr(batch, side), r_in))
         assert not pad1.any() and not pad2.any()  # padding slots stay exactly zero
-        d = _to_pyg(graphs)
-        d2 = _to_pyg(graphs, feats=list(r_in))
+        d = _to_pyg(graphs, pseudo=pseudo)
+        d2 = _to_pyg(graphs, feats=list(r_in), pseudo=pseudo)
         with torch.no_grad():
             _close(_valid_rows(h1, graphs), ref.psi_1(d.x, d.edge_index, d.edge_attr), "psi_1")
             _close(_valid_rows(h2, graphs), ref.psi_2(d2.x, d2.edge_index, d2.edge_attr), "psi_2")
@@ -410,15 +411,9 @@ def _ref_y(pairs: list[Pair]) -> torch.Tensor:
     return torch.tensor([rows, cols], dtype=torch.long)
 
 
-GRAD_CHECKED = [
-    "psi_1.convs.0.weight",
-    "psi_1.convs.1.lin.weight",
-    "psi_1.final.weight",
-    "psi_2.convs.0.weight",
-    "psi_2.final.bias",
-    "mlp.0.weight",
-    "mlp.2.bias",
-]
+# gradients that are 0 by construction on both sides: ψ2's final bias cancels in
+# o_s − o_t, the MLP's last bias shifts a whole softmax row
+ZERO_GRAD = ("psi_2.final.bias", "mlp.2.bias")
 
 
 def test_training_loss_and_gradients_agree(setup):
@@ -452,8 +447,13 @@ def test_training_loss_and_gradients_agree(setup):
     _close(value, ref_loss, "loss")
     ours_g = _layout(grads)
     named = dict(ref.named_parameters())
-    for name in GRAD_CHECKED:
-        _close(ours_g[name], named[name].grad, f"d loss / d {name}")
+    assert set(ours_g) == set(named)
+    for name, p in named.items():  # every one of the 20 tensors
+        _close(ours_g[name], p.grad, f"d loss / d {name}")
+        if name in ZERO_GRAD:
+            assert np.abs(ours_g[name]).max() < 1e-6 and p.grad.abs().max() < 1e-6, name
+        else:
+            assert p.grad.abs().max() > 1e-5, name  # a real gradient was compared
     # the per-pair mean (fit's mean over `dgmc.loss`) weights a 1-match pair like a
     # 4-match one: a different number
     assert abs(float(np.mean(per_pair)) - ref_loss.item()) > 1e-2

@@ -28,7 +28,7 @@ from jax import Array
 from acoid_jax import nn, optim
 from acoid_jax.graph import Pair, STGraph
 
-PSEUDO = ("cartesian", "polar", "distance")
+PSEUDO = ("cartesian", "cartesian_max", "polar", "distance")
 
 
 # ----------------------------------------------------------------------------------
@@ -108,9 +108,11 @@ def geometry(pos: Array, mask: Array, *, pseudo: str, radius: float, kernel_size
     """Spatial edges j -> i (both valid, i != j, ‖p_j - p_i‖ <= radius) and their basis.
 
     Pseudo-coordinates u_ij in [0, 1]^dim of the offset p_j - p_i in the vehicle's frame:
-      cartesian: offset / (2 radius) + 1/2 per axis (PyG's `Cartesian`, with the fixed
-                 radius in place of the per-graph maximum, so a node's u does not depend
-                 on which other nodes are present); open splines.
+      cartesian: offset / (2 radius) + 1/2 per axis (PyG's `Cartesian(max_value=radius)`:
+                 the fixed radius in place of the per-graph maximum, so a node's u does
+                 not depend on which other nodes are present); open splines.
+      cartesian_max: offset / (2 m) + 1/2, m the largest |offset| coordinate over the
+                 frame's edges (PyG's `Cartesian()` default, as DGMC's examples use it).
       polar:     (‖offset‖ / radius, atan2 / 2π mod 1) (PyG's `Polar`); the angle on a
                  closed (periodic) spline.
       distance:  ‖offset‖ / radius alone: invariant to the vehicle's heading.
@@ -124,8 +126,13 @@ def geometry(pos: Array, mask: Array, *, pseudo: str, radius: float, kernel_size
     edge = mask[:, None] & mask[None, :] & ~jnp.eye(o, dtype=bool) & (dist <= radius)
     k = kernel_size
     rho = jnp.clip(dist / radius, 0.0, 1.0)
-    if pseudo == "cartesian":
-        u = jnp.clip(off / (2.0 * radius) + 0.5, 0.0, 1.0)
+    if pseudo in ("cartesian", "cartesian_max"):
+        if pseudo == "cartesian":
+            scale = 2.0 * radius
+        else:  # PyG's `Cartesian()` default: the largest |offset| over the graph's edges
+            top = jnp.max(jnp.where(edge[..., None], jnp.abs(off), 0.0))
+            scale = 2.0 * jnp.where(top > 0, top, 1.0)
+        u = jnp.clip(off / scale + 0.5, 0.0, 1.0)
         parts = [_hat(u[..., 0] * (k - 1), k, False), _hat(u[..., 1] * (k - 1), k, False)]
     elif pseudo == "polar":
         theta = jnp.arctan2(off[..., 1], off[..., 0]) / (2 * math.pi)
