@@ -21,6 +21,18 @@ Sun et al.'s circle loss (kind="sun"), on similarities s (cosine), margin m:
     l(a) = log(1 + sum_n exp[gamma a_n (s_n - m)] * sum_p exp[-gamma a_p (s_p - 1 + m)]),
     a_p = [1 + m - s_p]_+, a_n = [s_n + m]_+ (no gradient through a_p, a_n, as Sun et al.).
 An anchor without a positive or without a negative contributes 0 in Sun's form.
+
+Contrastive form (`contrastive_loss`, kind="contrastive"; ours, not the paper's), on
+cosine similarities s with a temperature t:
+    node term, per anchor a with positives P(a) among the other side's valid nodes V:
+        l(a) = logsumexp_{v in V} s_av / t - logsumexp_{p in P} s_ap / t
+    (softmax cross-entropy of the true match; InfoNCE), both directions;
+    covisibility term, per valid node i against the other side's graph embedding z':
+        BCE(sigmoid(s(m_i, z') / t), covisible_i), both directions.
+    L = mean over node anchors + covis_weight * mean over covisibility nodes.
+Unlike Eq. 14 it does not ask z to lie within delta_p of every covisible node: only on
+the positive side of a logistic boundary, which a mean embedding can satisfy; and the
+node term is the softmax the matcher (Eq. 13) applies at test time.
 """
 
 from __future__ import annotations
@@ -29,9 +41,17 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-__all__ = ["coid_loss", "circle_terms", "node_match_accuracy", "pairwise_distance"]
+__all__ = [
+    "coid_loss",
+    "circle_terms",
+    "contrastive_loss",
+    "pair_loss",
+    "node_match_accuracy",
+    "pairwise_distance",
+]
 
-KINDS = ("paper", "sun")
+CIRCLE_KINDS = ("paper", "sun")
+KINDS = (*CIRCLE_KINDS, "contrastive")
 
 
 def pairwise_distance(a: Array, b: Array) -> Array:
@@ -115,7 +135,7 @@ def circle_terms(
     elif kind == "sun":
         terms = _sun_terms(anchors @ cands.T, pos, neg, gamma=gamma, margin=margin)
     else:
-        raise ValueError(f"unknown loss kind {kind!r}; allowed: {', '.join(KINDS)}")
+        raise ValueError(f"unknown circle loss {kind!r}; allowed: {', '.join(CIRCLE_KINDS)}")
     return jnp.sum(jnp.where(anchor_mask, terms, 0.0))
 
 
@@ -159,6 +179,75 @@ def coid_loss(
     g_col_to_ego = circle_terms(z_col[None], has_col, m_ego, cov_ego[None], neg_ego, **kw)
     g_ego_to_col = circle_terms(z_ego[None], has_ego, m_col, cov_col[None], neg_col, **kw)
     return 0.25 * (col_to_ego + ego_to_col + g_col_to_ego + g_ego_to_col)
+
+
+def _info_nce(sim: Array, pos: Array, valid: Array) -> tuple[Array, Array]:
+    """Per-anchor softmax cross-entropy of the positives among the valid candidates.
+
+    sim: [A, N] logits, pos: [A, N] bool (subset of valid), valid: [A, N] bool
+    returns: (loss [A], has_positive [A] bool); 0 where an anchor has no positive.
+    """
+    lse_all, _ = _masked_lse(sim, valid)
+    lse_pos, has = _masked_lse(sim, pos & valid)
+    return jnp.where(has, lse_all - lse_pos, 0.0), has
+
+
+def _bce_logits(logit: Array, label: Array) -> Array:
+    """Binary cross-entropy of sigmoid(logit) against a bool label, stable form."""
+    return jax.nn.softplus(logit) - jnp.where(label, logit, 0.0)
+
+
+def contrastive_loss(
+    m_ego: Array,
+    mask_ego: Array,
+    z_ego: Array,
+    m_col: Array,
+    mask_col: Array,
+    z_col: Array,
+    corr: Array,
+    cov_ego: Array,
+    cov_col: Array,
+    *,
+    temperature: float = 0.1,
+    covis_weight: float = 1.0,
+) -> Array:
+    """Softmax cross-entropy of the true matches (both directions) plus a logistic
+    covisibility term on cos(m_i, z') (both directions); see the module docstring.
+
+    Arguments as `coid_loss`. Returns a scalar: the mean over node anchors that have a
+    match, plus `covis_weight` times the mean over valid nodes; 0 for an empty pair.
+    """
+    corr = corr & mask_ego[:, None] & mask_col[None, :]
+    cov_ego, cov_col = cov_ego & mask_ego, cov_col & mask_col
+    sim = (m_ego @ m_col.T) / temperature  # [O_ego, O_col]
+    valid = mask_ego[:, None] & mask_col[None, :]
+    e2c, has_e = _info_nce(sim, corr, valid)  # ego anchors over collaborator nodes
+    c2e, has_c = _info_nce(sim.T, corr.T, valid.T)
+    n_anchor = jnp.sum(has_e) + jnp.sum(has_c)
+    node = (jnp.sum(e2c) + jnp.sum(c2e)) / jnp.maximum(n_anchor, 1).astype(sim.dtype)
+    logit_e = (m_ego @ z_col) / temperature  # ego node i vs the collaborator's z'
+    logit_c = (m_col @ z_ego) / temperature
+    bce = jnp.sum(jnp.where(mask_ego, _bce_logits(logit_e, cov_ego), 0.0)) + jnp.sum(
+        jnp.where(mask_col, _bce_logits(logit_c, cov_col), 0.0)
+    )
+    n_node = jnp.sum(mask_ego) + jnp.sum(mask_col)
+    covis = bce / jnp.maximum(n_node, 1).astype(sim.dtype)
+    return node + covis_weight * covis
+
+
+def pair_loss(kind: str, *args: Array, **opts) -> Array:
+    """The training loss `kind` (one of KINDS) of one pair; arguments as `coid_loss`.
+
+    opts: gamma, delta_p, delta_n, margin, hinge for the circle forms; temperature,
+    covis_weight for "contrastive" (options of the other forms are ignored).
+    """
+    if kind == "contrastive":
+        keep = ("temperature", "covis_weight")
+        return contrastive_loss(*args, **{k: v for k, v in opts.items() if k in keep})
+    if kind not in CIRCLE_KINDS:
+        raise ValueError(f"unknown loss kind {kind!r}; allowed: {', '.join(KINDS)}")
+    keep = ("gamma", "delta_p", "delta_n", "margin", "hinge")
+    return coid_loss(*args, kind=kind, **{k: v for k, v in opts.items() if k in keep})
 
 
 def node_match_accuracy(

@@ -295,7 +295,8 @@ def embed(params: Params, g: graph_lib.STGraph, cfg: Any) -> tuple[Array, Array,
     """Node embeddings m, graph embedding z and semantic weights beta of one graph.
 
     g: STGraph with feat [T, O, F], pos [T, O, 3], mask [T, O]
-    cfg: ModelConfig-like (heads, pool_ratio, activation, normalize, distance_scale)
+    cfg: ModelConfig-like (heads, pool_ratio, activation, normalize, distance_scale,
+         optionally last_activation)
     returns: m [T, O, D] (zeros on padded cells), z [D], beta [2] = (spat, temp)
     """
     act = nn.activation(cfg.activation)
@@ -308,8 +309,12 @@ def embed(params: Params, g: graph_lib.STGraph, cfg: Any) -> tuple[Array, Array,
     if not fold:
         x = x @ w_proj
     beta = None
+    last = len(params["layers"]) - 1
     for i, layer in enumerate(params["layers"]):
-        x, beta = _layer(layer, x, edges, cfg.heads, act, w_proj if fold and i == 0 else None)
+        # The paper's sigma on the last layer too, or (last_activation off) a linear last
+        # layer, so that m is not confined to the positive orthant (docs/model.md).
+        a = act if i < last or getattr(cfg, "last_activation", True) else (lambda h: h)
+        x, beta = _layer(layer, x, edges, cfg.heads, a, w_proj if fold and i == 0 else None)
     m = nn.l2_normalize(x) if cfg.normalize else x
     m = jnp.where(node_mask[..., None], m, 0.0)
     zs = _pool(params["pool"]["spat"], m, node_mask, cfg.pool_ratio)

@@ -75,3 +75,30 @@ def _save(fig, plt, path) -> Path:
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def plot_learning_curve(history: Sequence[dict], path, references: dict | None = None) -> Path:
+    """Training loss, validation node accuracy and retrieval AUC against the step.
+
+    history: the rows of a run's metrics.jsonl ({"step", "loss", "val_node_acc",
+    "val_retrieval_auc", ...}); references: optional {title: {"node_acc", "retrieval_auc"}}
+    drawn as horizontal lines (the learning-free levels the model must clear).
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6))
+    steps = [r["step"] for r in history]
+    axes[0].plot(steps, [r["loss"] for r in history], lw=0.8)
+    axes[0].set(title="training loss", xlabel="step")
+    for ax, key, title in (
+        (axes[1], "node_acc", "validation node accuracy"),
+        (axes[2], "retrieval_auc", "validation retrieval AUC"),
+    ):
+        rows = [r for r in history if f"val_{key}" in r]
+        ax.plot([r["step"] for r in rows], [r[f"val_{key}"] for r in rows], "o-", label="model")
+        for i, (name, ref) in enumerate((references or {}).items()):
+            if ref.get(key) is not None:
+                ax.axhline(ref[key], ls="--", color=f"C{i + 1}", label=name)
+        ax.set(title=title, xlabel="step")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, plt, path)

@@ -142,17 +142,33 @@ def _row(m: dict, direction: str = "col_to_ego") -> dict:
     return {k: (float("nan") if d[k] is None else float(d[k])) for k in METRICS}
 
 
+REFERENCE_METHODS = ("ref_appearance", "ref_appearance_mean")  # learning-free rows
+DIAGNOSTICS = ("node_acc", "retrieval_auc")
+
+
 def run_ours(cfg, splits, out: Path, seed: int, *, log=print) -> dict[str, dict]:
-    """Train our model with `seed`; {"ours": row, "ours_ne": row} on the test split."""
+    """Train our model with `seed`; {"ours": row, "ours_ne": row, "ref_appearance": row,
+    "ref_appearance_mean": row} on the test split. Every row has P, R, F1, BIS, tau and the
+    budget-free diagnostics (node accuracy, retrieval AUC) of its embeddings; the
+    references (raw appearance, its temporal mean) use the policy "ours" and their own tau
+    chosen on the validation split, and do not depend on the seed."""
     cfg = config_lib.apply_overrides(cfg, ["--train.seed", str(seed)])
     t0 = time.perf_counter()
     res = train.train(cfg, splits["train"], splits.get("val"), out, quiet=True)
     rep = evaluate.report(cfg, res.params, splits, policies=("ours", "ours_ne"), seed=seed)
     log(
         f"    ours (seed {seed}): {res.step} steps in {time.perf_counter() - t0:.0f} s, "
-        f"tau={rep['tau']:.3f}"
+        f"tau={rep['tau']:.3f}, node acc {rep['diagnostics']['node_acc']:.3f}, "
+        f"retrieval AUC {rep['diagnostics']['retrieval_auc']:.3f}"
     )
-    return {p: _row(rep["policies"][p]) | {"tau": rep["tau"]} for p in ("ours", "ours_ne")}
+    rows = {
+        p: _row(rep["policies"][p]) | {"tau": rep["tau"]} | rep["diagnostics"]
+        for p in ("ours", "ours_ne")
+    }
+    for kind, entry in rep["references"].items():
+        row = _row(entry["policies"][cfg.sharing.policy]) | {"tau": entry["tau"]}
+        rows[f"ref_{kind}"] = row | entry["diagnostics"]
+    return rows
 
 
 class FittedBaseline(NamedTuple):

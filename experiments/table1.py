@@ -8,7 +8,10 @@ For every scenario: simulate (or reuse) the runs, build the dataset, train our m
 each baseline per training seed, choose every threshold on the validation run, score the
 held-out test run with k = 4 nodes per round and 3 rounds (the paper's setting; ours and
 ours_ne share one trained model and differ in the sharing policy; the baselines receive
-random query nodes). Writes experiments/results/table1{,-quick}.{csv,md}.
+random query nodes). The learning-free references (raw appearance and its temporal mean
+as embeddings, scored by the same protocol with their own tau) are extra rows, and every
+row of ours and the references carries the budget-free node accuracy. Writes
+experiments/results/table1{,-quick}.{csv,md}.
 """
 
 from __future__ import annotations
@@ -33,26 +36,34 @@ def parse(argv):
     return p.parse_args(argv)
 
 
+COLUMNS = (*C.METRICS, "node_acc")  # per scenario; node accuracy needs no budget
+
+
 def markdown(rows: list[dict], floors: dict, scenarios, methods, note: str) -> str:
     lines = ["# Table I (reproduced)", "", note, ""]
-    head = "| method | " + " | ".join(f"{s} P | {s} R | {s} F1 | {s} BIS" for s in scenarios) + " |"
-    lines += [head, "|---" * (1 + 4 * len(scenarios)) + "|"]
-    for m in methods:
+    head = "| method | " + " | ".join(
+        f"{s} P | {s} R | {s} F1 | {s} BIS | {s} node acc" for s in scenarios
+    )
+    lines += [head + " |", "|---" * (1 + len(COLUMNS) * len(scenarios)) + "|"]
+    present = {r["method"] for r in rows}
+    for m in [*methods, *(r for r in C.REFERENCE_METHODS if r in present)]:
         cells = []
         for s in scenarios:
             rs = [r for r in rows if r["scenario"] == s and r["method"] == m]
-            cells += [C.mean_std([r[k] for r in rs]) for k in C.METRICS]
+            cells += [C.mean_std([r.get(k, float("nan")) for r in rs]) for k in COLUMNS]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     cells = []
     for s in scenarios:
         f = floors.get(s, {})
-        cells += [f"{f[k]:.4f}" if k in f else "–" for k in ("precision", "recall", "f1")] + ["–"]
+        cells += [f"{f[k]:.4f}" if k in f else "–" for k in ("precision", "recall", "f1")]
+        cells += ["–", "–"]
     lines.append("| appearance NN (floor, all objects shared) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0) -> None:
-    C.write_csv(out / f"{tag}.csv", rows, ["scenario", "method", "seed", *C.METRICS, "tau"])
+    fields = ["scenario", "method", "seed", *C.METRICS, "tau", *C.DIAGNOSTICS]
+    C.write_csv(out / f"{tag}.csv", rows, fields)
     done = [s for s in scenarios if s in floors]
     wall = time.perf_counter() - t0
     note = (
@@ -90,6 +101,11 @@ def main(argv=None) -> int:
                     for m in ("ours", "ours_ne")
                     if m in methods
                 ]
+                if seed == seeds[0]:  # the learning-free references do not depend on it
+                    rows += [
+                        {"scenario": scen, "method": m, "seed": seed, **got[m]}
+                        for m in C.REFERENCE_METHODS
+                    ]
             for name in [m for m in methods if m not in ("ours", "ours_ne")]:
                 row = C.run_baseline(name, cfg, splits, seed, sizes, log=print)
                 rows.append({"scenario": scen, "method": name, "seed": seed, **row})

@@ -137,3 +137,53 @@ def test_synthetic_pairs_shapes():
     d = data.synthetic_pairs(5, window=3, slots=6, feat_dim=4, nuisance=2)
     assert d.ego.feat.shape == (5, 3, 6, 6) and d.collab.mask.shape == (5, 3, 6)
     assert d.size == 5 and d.take(np.array([1, 3])).size == 2
+
+
+# ----------------------------------------------------------------- the dataset command
+
+
+def _flags(cfg):
+    return [
+        "--sim.seconds", "6", "--sim.workers", "1", "--sim.logs", cfg.sim.logs,
+        "--data.cache", cfg.data.cache, "--data.train_seeds", "0", "--data.val_seeds", "1",
+        "--data.test_seeds", "2", "--data.stride", "2", "--data.slots", "24",
+    ]  # fmt: skip
+
+
+def test_dataset_command_builds_from_a_scenario_then_reuses_it(tiny, capsys):
+    from acoid_jax import dataset
+
+    cfg, logs = tiny
+    assert dataset.main(_flags(cfg)) == 0
+    out = capsys.readouterr().out
+    folder = out.strip().splitlines()[-1].removeprefix("dataset: ")
+    expect, _ = data.build(logs, cfg.data, "normal-1", log=lambda *_: None)
+    assert folder == str(expect)  # the same folder train and every experiment read
+    assert dataset.main([*_flags(cfg), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["folder"] == folder and doc["counts"]["train"]["pairs"] > 0
+    mtime = (expect / "train.npz").stat().st_mtime_ns
+    assert dataset.main(_flags(cfg)) == 0 and "reusing" in capsys.readouterr().out
+    assert (expect / "train.npz").stat().st_mtime_ns == mtime  # reused, not rebuilt
+
+
+def test_dataset_command_from_logs_and_bad_logs(tiny, tmp_path, capsys):
+    from acoid_jax import dataset
+
+    cfg, logs = tiny
+    cache = ["--data.cache", str(tmp_path / "c"), "--data.stride", "2", "--data.slots", "24"]
+    args = ["--train", str(logs["train"][0]), "--test", str(logs["test"][0]), "--name", "mine"]
+    assert dataset.main([*args, *cache]) == 0
+    folder = capsys.readouterr().out.strip().splitlines()[-1].removeprefix("dataset: ")
+    manifest = data.read_manifest(folder)
+    assert set(manifest["splits"]) == {"train", "test"} and "mine-" in folder
+    before = sorted(p.name for p in (tmp_path / "c").iterdir())
+    missing = tmp_path / "nope.mcap"
+    assert dataset.main(["--train", str(missing), *cache]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "nope.mcap" in err[0]
+    assert dataset.main(["--val", str(logs["val"][0]), *cache]) == 2  # no train split
+    assert "--train" in capsys.readouterr().err
+    same = str(logs["train"][0])
+    assert dataset.main(["--train", same, "--test", same, *cache]) == 2
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before  # nothing written

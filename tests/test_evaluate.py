@@ -18,7 +18,8 @@ from acoid_jax import checkpoint, config, data, evaluate, model
 from acoid_jax import sweep as sweep_mod
 
 MODEL = config.ModelConfig(in_proj=16, width=16, heads=2, layers=1)
-CFG = config.Config(model=MODEL, sharing=config.SharingConfig(budget=2, rounds=2))
+DATA = config.DataConfig(features="appearance")  # synthetic features are all appearance
+CFG = config.Config(data=DATA, model=MODEL, sharing=config.SharingConfig(budget=2, rounds=2))
 BATCH = ["--batch", "8"]
 
 
@@ -29,7 +30,7 @@ def setup(tmp_path_factory):
         name: data.synthetic_pairs(24, window=3, slots=6, feat_dim=8, seed=s)
         for s, name in enumerate(("train", "val", "test"))
     }
-    data.write_dataset(root / "ds", splits, config.DataConfig(), "synthetic")
+    data.write_dataset(root / "ds", splits, DATA, "synthetic")
     params = model.init(jax.random.key(0), MODEL, 8)
     meta = {"config": config.to_dict(CFG), "feat_dim": 8, "step": 0, "manifest_hash": ""}
     checkpoint.save(root / "plain.npz", {"params": params}, meta)
@@ -114,6 +115,28 @@ def test_report_chooses_tau_on_val_and_reuses_it(setup):
     fixed = config.update(CFG, "eval", "tau", doc["tau"])
     again = evaluate.report(fixed, params, {"test": splits["test"]}, batch=8)
     assert again["tau_source"] == "config" and again["policies"] == doc["policies"]
+
+
+def test_report_puts_learning_free_references_beside_the_model(setup):
+    from acoid_jax import diagnostics
+
+    params, splits = setup["params"], setup["splits"]
+    doc = evaluate.report(CFG, params, splits, batch=8, policies=["ours"])
+    assert doc["diagnostics"] == diagnostics.diagnose(
+        evaluate.embed_split(params, MODEL, splits["test"], batch=8)
+    )
+    assert set(doc["references"]) == set(diagnostics.REFERENCES)
+    for kind, entry in doc["references"].items():
+        test = diagnostics.reference_embeddings(splits["test"], kind, "appearance")
+        val = diagnostics.reference_embeddings(splits["val"], kind, "appearance")
+        assert entry["diagnostics"] == diagnostics.diagnose(test)
+        # scored by the same protocol, its own tau chosen on val
+        same = evaluate.report_from_pairs(CFG, test, val_pairs=val, policies=["ours"])
+        assert entry["tau"] == same["tau"] and entry["policies"] == same["policies"]
+        assert diagnostics.REFERENCE_TITLES[kind] in doc["table"]
+    # an untrained model on these features does not beat raw appearance: the report says so
+    assert "verdict: the trained model does NOT beat" in doc["table"]
+    assert doc["comparison"].endswith(".") and "| trained model |" in doc["comparison"]
 
 
 def test_evaluate_cli_from_checkpoint(setup, tmp_path, capsys):

@@ -47,13 +47,17 @@ def test_table1_smoke(tmp_path):
         str(tmp_path / "r"),
     )
     got = rows(tmp_path / "r" / "table1-quick.csv")
-    assert [r["method"] for r in got] == ["ours", "ours_ne", "gcn_gm"]
+    refs = ["ref_appearance", "ref_appearance_mean"]
+    assert [r["method"] for r in got] == ["ours", "ours_ne", *refs, "gcn_gm"]
     for r in got:
         for k in ("precision", "recall", "f1"):
             assert 0.0 <= float(r[k]) <= 1.0
         assert float(r["bis"]) >= 0.0 or r["bis"] == "nan"
+        if r["method"] != "gcn_gm":  # ours and the references carry the diagnostics
+            assert 0.0 <= float(r["node_acc"]) <= 1.0 and 0.0 <= float(r["retrieval_auc"]) <= 1
     md = (tmp_path / "r" / "table1-quick.md").read_text()
     assert "| ours |" in md and "appearance NN" in md
+    assert "| ref_appearance_mean |" in md and "node acc" in md
 
 
 @pytest.mark.slow

@@ -172,6 +172,84 @@ def test_node_match_accuracy_ignores_masked_ego_nodes():
 def test_unknown_kind_raises():
     with pytest.raises(ValueError, match="allowed: paper, sun"):
         losses.coid_loss(*random_pair(8), kind="triplet")
+    with pytest.raises(ValueError, match="allowed: paper, sun, contrastive"):
+        losses.pair_loss("triplet", *random_pair(8))
+
+
+# ------------------------------------------------------------------ contrastive form
+
+contrastive_jit = jax.jit(losses.contrastive_loss, static_argnames=("temperature", "covis_weight"))
+
+
+def naive_contrastive(batch, t=0.1, w=1.0):
+    """The contrastive loss written out per anchor, in float64 NumPy."""
+    m_e, k_e, z_e, m_c, k_c, z_c, corr, cov_e, cov_c = (np.asarray(a, np.float64) for a in batch)
+    k_e, k_c, corr = k_e.astype(bool), k_c.astype(bool), corr.astype(bool)
+    cov_e, cov_c = cov_e.astype(bool) & k_e, cov_c.astype(bool) & k_c
+    corr = corr & k_e[:, None] & k_c[None]
+    sim = m_e @ m_c.T / t
+    node_terms = []
+    for s, c, own, other in ((sim, corr, k_e, k_c), (sim.T, corr.T, k_c, k_e)):
+        for a in np.flatnonzero(own):
+            if not c[a].any():
+                continue
+            lse_all = np.log(np.exp(s[a][other]).sum())
+            lse_pos = np.log(np.exp(s[a][c[a]]).sum())
+            node_terms.append(lse_all - lse_pos)
+    bce = []
+    for m, k, z, cov in ((m_e, k_e, z_c, cov_e), (m_c, k_c, z_e, cov_c)):
+        for i in np.flatnonzero(k):
+            p = 1.0 / (1.0 + np.exp(-(m[i] @ z) / t))
+            bce.append(-np.log(p) if cov[i] else -np.log(1.0 - p))
+    return np.mean(node_terms) + w * np.mean(bce)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contrastive_loss_matches_dense_numpy(seed):
+    batch = random_pair(seed)
+    for t, w in ((0.1, 1.0), (0.5, 0.3)):
+        got = float(contrastive_jit(*batch, temperature=t, covis_weight=w))
+        np.testing.assert_allclose(got, naive_contrastive(batch, t, w), rtol=2e-5)
+    assert float(losses.pair_loss("contrastive", *batch, temperature=0.1)) == pytest.approx(
+        float(contrastive_jit(*batch)), rel=1e-6
+    )
+
+
+def test_contrastive_loss_ignores_padding_and_is_zero_when_empty():
+    batch = list(random_pair(3))
+    base = float(contrastive_jit(*batch))
+    # garbage in the masked slots (ego slot O-1, collaborator slots O-2, O-1) changes nothing
+    m_e, m_c = np.array(batch[0]), np.array(batch[3])
+    m_e[-1], m_c[-2:] = 7.0, -3.0
+    batch[0], batch[3] = jnp.asarray(m_e), jnp.asarray(m_c)
+    assert float(contrastive_jit(*batch)) == pytest.approx(base, rel=1e-6)
+    empty = list(batch)
+    empty[1], empty[4] = jnp.zeros(O, bool), jnp.zeros(O, bool)
+    val, grads = jax.value_and_grad(losses.contrastive_loss, argnums=(0, 3))(*empty)
+    assert float(val) == 0.0
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def test_contrastive_loss_prefers_aligned_embeddings():
+    batch = list(random_pair(4))
+    aligned = np.array(batch[3])
+    aligned[3 - np.arange(4)] = np.asarray(batch[0])[np.arange(4)]  # matches coincide
+    better = list(batch)
+    better[3] = jnp.asarray(aligned)
+    assert float(contrastive_jit(*better)) < float(contrastive_jit(*batch)) - 0.5
+
+
+def test_contrastive_gradient_matches_central_differences(x64):
+    batch = [jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a for a in random_pair(5)]
+
+    def f(m_e, z_e, m_c, z_c):
+        return losses.contrastive_loss(
+            m_e, batch[1], z_e, m_c, batch[4], z_c, *batch[6:], temperature=0.3, covis_weight=0.7
+        )
+
+    from jax.test_util import check_grads
+
+    check_grads(f, (batch[0], batch[2], batch[3], batch[5]), order=1, modes=["rev"], eps=1e-6)
 
 
 # ---------------------------------------------------- model + loss, finite differences

@@ -1,0 +1,107 @@
+"""Learning curves: validation node accuracy and retrieval AUC of our model against the
+training step, beside the learning-free references (raw appearance, its temporal mean).
+
+    python experiments/learning_curve.py --scenarios normal-1 --steps 2000 --eval-every 100
+    python experiments/learning_curve.py --data data/cache/normal-1-<hash> --tag n1-scale
+    python experiments/learning_curve.py --quick
+
+Every point is measured on the validation run only. Writes
+experiments/results/learning_curve-<tag>.{csv,png} (one row per evaluation and per
+reference) and prints where the curve stops improving (the plateau: the first evaluation
+after which no later one beats it by more than 0.5 points of node accuracy).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as C  # noqa: E402
+
+from acoid_jax import config as config_lib  # noqa: E402
+from acoid_jax import diagnostics, train  # noqa: E402
+from acoid_jax import evaluate as eval_lib  # noqa: E402
+
+PLATEAU = 0.005  # node accuracy within which later evaluations count as no better
+
+
+def parse(argv):
+    p = C.experiment_parser(__doc__)
+    p.add_argument("--scenarios", default="normal-1")
+    p.add_argument("--data", help="a built dataset folder instead of --scenarios")
+    p.add_argument("--eval-every", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--loss", default=None, help="train.loss (default: the config's)")
+    p.add_argument("--tag", default=None)
+    return p.parse_args(argv)
+
+
+def plateau_step(rows: list[dict]) -> int:
+    """The first evaluated step after which no later evaluation improves node accuracy
+    by more than PLATEAU."""
+    acc = [r["val_node_acc"] for r in rows]
+    for i, a in enumerate(acc):
+        if all(b <= a + PLATEAU for b in acc[i + 1 :]):
+            return rows[i]["step"]
+    return rows[-1]["step"]
+
+
+def curve(cfg, splits, out: Path) -> tuple[list[dict], dict]:
+    """(evaluation rows, {reference title: diagnostics}) of one training run."""
+    res = train.train(cfg, splits["train"], splits["val"], out, quiet=True)
+    rows = [r for r in res.history if "val_node_acc" in r]
+    refs = {
+        diagnostics.REFERENCE_TITLES[k]: diagnostics.diagnose(
+            diagnostics.reference_embeddings(splits["val"], k, cfg.data.features)
+        )
+        for k in diagnostics.REFERENCES
+    }
+    return rows, refs
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    sizes = C.sizes_from(args)
+    work, out = Path(args.work), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    extra = ["--train.eval_every", str(args.eval_every), "--train.seed", str(args.seed)]
+    extra += ["--train.loss", args.loss] if args.loss else []
+    targets = [("data", args.data)] if args.data else [(s, None) for s in args.scenarios.split(",")]
+    t0 = time.perf_counter()
+    for scen, folder in targets:
+        base = "normal-1" if folder else scen
+        cfg = C.scenario_config(base, sizes, logs=work / "logs", cache=work / "cache", extra=extra)
+        if folder:
+            splits, _ = eval_lib.load_splits(folder, ("train", "val"))
+        else:
+            splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
+        tag = args.tag or (Path(folder).name if folder else scen) + ("-quick" if args.quick else "")
+        rows, refs = curve(cfg, splits, work / "runs" / f"curve-{tag}")
+        table = [
+            {"step": r["step"], "what": "model", "node_acc": r["val_node_acc"],
+             "retrieval_auc": r["val_retrieval_auc"], "loss": r["loss"]}
+            for r in rows
+        ] + [{"step": "", "what": name, **v, "loss": ""} for name, v in refs.items()]  # fmt: skip
+        C.write_csv(out / f"learning_curve-{tag}.csv", table)
+        from acoid_jax import plots
+
+        try:
+            plots.plot_learning_curve(rows, out / f"learning_curve-{tag}.png", refs)
+        except ImportError as err:
+            print(f"note: {err}")
+        best = max(rows, key=lambda r: r["val_node_acc"])
+        print(
+            f"[{tag}] {len(splits['train'].run)} training pairs, {cfg.train.steps} steps "
+            f"({time.perf_counter() - t0:.0f} s): best val node acc {best['val_node_acc']:.4f} "
+            f"at step {best['step']}, plateau from step {plateau_step(rows)}; references "
+            + ", ".join(f"{k} {v['node_acc']:.4f}" for k, v in refs.items())
+            + f"; config {config_lib.to_dict(cfg)['train']}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,120 @@
+"""Learning-free references and diagnostics: known answers, by-hand AUCs, and a trained
+model that must beat the current-frame reference by a margin."""
+
+import numpy as np
+import pytest
+
+from acoid_jax import config as C
+from acoid_jax import data, diagnostics, train
+from acoid_jax.graph import STGraph
+from acoid_jax.sharing import Embeddings, PairEmbeddings
+
+
+def _window(frames_feat, obj):
+    """One window: frames_feat [T, O, F] all valid, obj [O] the same in every frame."""
+    feat = np.asarray(frames_feat, np.float32)
+    t, o, _ = feat.shape
+    return STGraph(
+        feat=feat[None],
+        pos=np.zeros((1, t, o, 3), np.float32),
+        mask=np.ones((1, t, o), bool),
+        obj=np.broadcast_to(np.asarray(obj, np.int32), (1, t, o)).copy(),
+    )
+
+
+def two_object_pair():
+    """Objects a = (1, 0), b = (0, 1). The ego sees both exactly in all 3 frames; the
+    collaborator sees them exactly in frames 0-1, but in the current frame a looks more
+    like b and b more like a. So the current frame matches both wrong, while the temporal
+    mean ((2.4, 0.6) / 3 for a) matches both right."""
+    a, b = [1.0, 0.0], [0.0, 1.0]
+    ego = _window([[a, b]] * 3, [10, 11])
+    col = _window([[a, b], [a, b], [[0.4, 0.6], [0.6, 0.4]]], [10, 11])
+    return data.PairData(ego, col, np.zeros(1, np.int32), np.zeros(1, np.int32))
+
+
+def test_temporal_mean_is_exactly_right_where_the_current_frame_is_wrong():
+    pair = two_object_pair()
+    cur = diagnostics.reference_embeddings(pair, "appearance", "appearance")
+    mean = diagnostics.reference_embeddings(pair, "appearance_mean", "appearance")
+    assert diagnostics.node_accuracy(cur) == 0.0
+    assert diagnostics.node_accuracy(mean) == 1.0
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(mean.col.m), axis=-1), 1.0, rtol=1e-6)
+    expect = np.array([2.4, 0.6]) / np.linalg.norm([2.4, 0.6])
+    np.testing.assert_allclose(np.asarray(mean.col.m)[0, 0], expect, rtol=1e-6)
+    # z is the normalised mean of the valid m
+    np.testing.assert_allclose(np.asarray(cur.ego.z)[0], [2**-0.5, 2**-0.5], rtol=1e-6)
+
+
+def test_reference_uses_only_the_appearance_part_and_valid_frames():
+    pair = two_object_pair()
+    from acoid_jax.sim.sensor import CLASS_NAMES
+
+    extra = len(CLASS_NAMES) + 3
+
+    def junk(g):
+        return g._replace(
+            feat=np.concatenate([g.feat, 50 * np.ones(g.feat.shape[:-1] + (extra,))], -1)
+        )
+
+    wide = pair._replace(ego=junk(pair.ego), collab=junk(pair.collab))
+    a = diagnostics.reference_embeddings(pair, "appearance_mean", "appearance")
+    b = diagnostics.reference_embeddings(wide, "appearance_mean", "appearance+class+size")
+    np.testing.assert_allclose(np.asarray(a.col.m), np.asarray(b.col.m), rtol=1e-6)
+    # a masked frame of garbage does not enter the mean
+    col = pair.collab
+    feat, mask = col.feat.copy(), col.mask.copy()
+    feat[0, 0], mask[0, 0] = 1e4, False
+    masked = pair._replace(collab=col._replace(feat=feat, mask=mask))
+    m = np.asarray(diagnostics.reference_embeddings(masked, "appearance_mean", "appearance").col.m)
+    expect = np.array([1.4, 0.6]) / np.linalg.norm([1.4, 0.6])
+    np.testing.assert_allclose(m[0, 0], expect, rtol=1e-6)
+    with pytest.raises(ValueError, match="unknown reference"):
+        diagnostics.reference_embeddings(pair, "colour", "appearance")
+
+
+def test_auc_by_hand():
+    # pairs (pos, neg): (0.35 > 0.1), (0.35 < 0.4), (0.8 > 0.1), (0.8 > 0.4) -> 3 / 4
+    assert diagnostics.auc([0.1, 0.4, 0.35, 0.8], [False, False, True, True]) == 0.75
+    assert diagnostics.auc([0.5, 0.5], [True, False]) == 0.5  # a tie counts one half
+    assert diagnostics.auc([0.2, 0.5, 0.5, 0.9], [False, True, False, True]) == 0.875
+    assert np.isnan(diagnostics.auc([0.1, 0.2], [True, True]))
+
+
+def test_retrieval_auc_by_hand():
+    """Ego nodes (ids 1, 2, 3) scored against the collaborator's z, collaborator nodes
+    (ids 2, 9) against the ego's z; id 2 is the only covisible object."""
+
+    def side(m, obj, z):
+        m = np.asarray(m, np.float32)[None]
+        return Embeddings(m, np.ones(m.shape[:2], bool), np.asarray(z, np.float32)[None],
+                          np.asarray(obj, np.int32)[None])  # fmt: skip
+
+    ego = side([[1, 0], [0, 1], [0.6, 0.8]], [1, 2, 3], [1, 0])
+    col = side([[0, 1], [1, 0]], [2, 9], [0, 1])
+    # ego vs z_col = (0, 1): scores 0, 1 (pos), 0.8; col vs z_ego = (1, 0): 0 (pos), 1
+    # pooled positives {1, 0}, negatives {0, 0.8, 1}: wins 1>0 (1) + 1>0.8 (1) + 1=1 (0.5)
+    # + 0=0 (0.5) = 3 of 6
+    got = diagnostics.retrieval_auc(PairEmbeddings(ego, col))
+    assert got == pytest.approx(3 / 6)
+
+
+def test_trained_model_beats_current_frame_reference_on_synthetic_data(tmp_path):
+    """Nuisance feature dimensions ruin the raw appearance; a short contrastive training
+    must learn to ignore them and clear the reference by a wide margin."""
+    kw = dict(window=3, slots=6, feat_dim=8, noise=0.3, nuisance=8)
+    tr, va = data.synthetic_pairs(320, seed=0, **kw), data.synthetic_pairs(48, seed=1, **kw)
+    cfg = C.apply_overrides(
+        C.Config(),
+        ["--model.in_proj", "16", "--model.width", "16", "--model.heads", "2"]
+        + ["--model.layers", "1", "--model.distance_scale", "1", "--train.batch", "8"]
+        + ["--train.lr", "1e-2", "--train.steps", "200", "--train.loss", "contrastive"]
+        + ["--train.eval_every", "100", "--train.checkpoint_every", "1000"],
+    )
+    res = train.train(cfg, tr, va, tmp_path, quiet=True)
+    last = res.history[-1]
+    ref = diagnostics.diagnose(diagnostics.reference_embeddings(va, "appearance", "appearance"))
+    assert last["val_node_acc"] > ref["node_acc"] + 0.25, (last, ref)
+    # Covisibility is random in this synthetic street (no geometry decides it), so the
+    # AUC is only checked to be logged at every evaluation.
+    assert all(0.0 < res.history[i]["val_retrieval_auc"] < 1.0 for i in (99, 199))
