@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -284,7 +285,9 @@ def train(
         if meta["config"]["model"] != config_lib.to_dict(cfg)["model"]:
             raise config_lib.ConfigError(f"{ckpt} was trained with another [model] config")
         params, state, start = trees["params"], trees["opt_state"], int(meta["step"])
-    _keep_metrics(out / "metrics.jsonl", start)  # steps after `start` are redone
+    writer = jax.process_index() == 0  # multi-process: process 0 writes the run folder
+    if writer:
+        _keep_metrics(out / "metrics.jsonl", start)  # steps after `start` are redone
     stepper = make_stepper(opt, mcfg, tcfg, mesh)
     params, state = jax.device_put((params, state), stepper.replicated)
     total = tcfg.steps if steps is None else steps
@@ -328,10 +331,13 @@ def train(
             val = evaluate_split(stepper, params, val_data, tcfg.batch)
             row |= {f"val_{k}": v for k, v in val.items()}
         history.append(row)
-        _append_jsonl(metrics_path, row)
+        if writer:
+            _append_jsonl(metrics_path, row)
         bar.update(1)
         timed_out = tcfg.max_minutes > 0 and time.perf_counter() - t_start > 60 * tcfg.max_minutes
-        if done % tcfg.checkpoint_every == 0 or done == total or timed_out:
+        if jax.process_count() > 1:  # every process stops at the same step: process 0's clock
+            timed_out = bool(multihost_utils.broadcast_one_to_all(np.bool_(timed_out)))
+        if writer and (done % tcfg.checkpoint_every == 0 or done == total or timed_out):
             checkpoint.save(
                 ckpt,
                 {"params": params, "opt_state": state},
@@ -370,6 +376,31 @@ def _table(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def init_distributed(args) -> None:
+    """`jax.distributed.initialize` from --distributed and its flags, checked first: a bad
+    combination is a user error (exit 2). Flags left out (None) are auto-detected by JAX
+    (SLURM, Open MPI, Kubernetes, JAX_COORDINATOR_ADDRESS ...)."""
+    n, i, addr = args.num_processes, args.process_id, args.coordinator
+    if not args.distributed:
+        if (n, i, addr) != (None, None, None):
+            raise cli.UserError("--coordinator, --num-processes, --process-id need --distributed")
+        return
+    if (n is None) != (i is None):
+        raise cli.UserError("give --num-processes and --process-id together (or neither)")
+    if n is not None and n < 1:
+        raise cli.UserError(f"--num-processes must be >= 1, got {n}")
+    if n is not None and not 0 <= i < n:
+        raise cli.UserError(f"--process-id must be in 0..{n - 1} (--num-processes {n}), got {i}")
+    if addr is not None:
+        host, _, port = addr.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise cli.UserError(f"--coordinator must be HOST:PORT, got {addr!r}")
+    try:
+        jax.distributed.initialize(addr, n, i)
+    except ValueError as err:  # e.g. nothing to auto-detect the coordinator from
+        raise cli.UserError(f"--distributed: {err}") from None
+
+
 @cli.entry
 def main(argv: Sequence[str] | None = None) -> int:
     p = cli.parser("python -m acoid_jax.train", __doc__.split("\n")[0])
@@ -381,12 +412,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="call jax.distributed.initialize() first (multi-host runs)",
     )
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    p.add_argument("--num-processes", type=int, metavar="N", help="processes in all")
+    p.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args, cfg = cli.parse(p, argv, base=default_config())
     cli.enable_compile_cache()
-    if args.distributed:
-        # None values are auto-detected (SLURM, Open MPI, JAX_COORDINATOR_ADDRESS, ...)
-        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    init_distributed(args)
+    if args.distributed and jax.process_count() > 1 and not args.data:
+        raise cli.UserError("--distributed needs --data DIR: build it once (acoid_jax.dataset)")
     out = cli.check_out_dir(args.out or cfg.train.out)
     if args.resume:
         check_resume(cfg, out)  # before any simulation; nothing written yet
@@ -398,7 +432,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_resume(cfg, out, int(splits["train"].ego.feat.shape[-1]))
     try:  # the input is known good: only now is the run folder written
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.toml").write_text(config_lib.dumps(cfg))
+        if jax.process_index() == 0:
+            (out / "config.toml").write_text(config_lib.dumps(cfg))
     except OSError as err:
         raise cli.UserError(f"--out {out}: cannot write the run folder: {err}") from None
     mhash = data_lib.manifest_hash(manifest)
@@ -416,8 +451,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 3
     print(f"trained {res.step} steps ({res.stopped}); checkpoint: {out / CHECKPOINT}")
     report = final_report(cfg, res.params, splits)
-    (out / "eval.json").write_text(json.dumps(report, indent=2))
     print(report["table"])
+    if jax.process_index() != 0:
+        return 0
+    (out / "eval.json").write_text(json.dumps(report, indent=2))
     return 0
 
 
