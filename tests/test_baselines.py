@@ -387,3 +387,26 @@ def test_fit_learns_and_compiles_once(name, tiny_sets):
         # trained uncertainty is higher on non-covisible query nodes
         assert unc[rec & ~cov].mean() > unc[rec & cov].mean()
     assert acc > 2 * chance, f"{name}: held-out accuracy {acc:.2f}, chance {chance:.2f}"
+
+
+def test_fit_weights_a_module_with_loss_parts_over_the_batch(tiny_sets):
+    """DGMC's published loss averages the NLL over every true match of the batch; `fit`
+    uses a module's `loss_parts` (per-pair sum, count) for that, not a per-pair mean."""
+    train, _ = tiny_sets
+
+    def parts(params, pair, cfg, *, key):
+        n_ego = jnp.sum(pair.ego.mask[-1]).astype(jnp.float32)
+        n_col = jnp.sum(pair.collab.mask[-1]).astype(jnp.float32)
+        return jnp.stack([params["w"] * n_ego, n_col])
+
+    mod = types.SimpleNamespace(
+        init=lambda key, cfg, f: {"w": jnp.float32(1.0)},
+        loss=lambda *a, **k: pytest.fail("loss used instead of loss_parts"),
+        loss_parts=parts,
+    )
+    res = fit(mod, None, train, steps=1, batch=8, lr=1e-2, seed=3)
+    idx = common.batch_order(train.size, 8, 1, 3)[0]
+    n_ego = train.ego.mask[idx, -1].sum(-1)
+    n_col = train.collab.mask[idx, -1].sum(-1)
+    assert res.history[0] == pytest.approx(n_ego.sum() / n_col.sum(), rel=1e-6)
+    assert abs(res.history[0] - np.mean(n_ego / n_col)) > 1e-3  # the two weightings differ

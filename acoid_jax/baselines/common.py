@@ -380,9 +380,10 @@ def fit(
 ) -> FitResult:
     """Train `module` (gcn_gm, dgmc or bdgm) on `train_data` (a `data.PairData`).
 
-    One jitted step: value_and_grad of the mean over `vmap(module.loss)` of a batch,
-    then our Adam. Batches are deterministic given `seed` (`batch_order`), always full,
-    so the step compiles once. `params` continues from given params instead of init.
+    One jitted step: value_and_grad of the mean over `vmap(module.loss)` of a batch (for
+    a module with `loss_parts`, e.g. DGMC: its summed parts' ratio, the published batch
+    weighting), then our Adam. Batches are deterministic given `seed` (`batch_order`),
+    always full, so the step compiles once. `params` continues from given params instead of init.
     """
     ego, col = train_data.ego, train_data.collab
     feat_dim = int(ego.feat.shape[-1])
@@ -395,6 +396,12 @@ def fit(
 
     def batch_loss(p, e, c, k):
         keys = jax.random.split(k, e.mask.shape[0])
+        if hasattr(module, "loss_parts"):
+            # the published weighting: the NLL averaged over every true match of the
+            # batch (sum of per-pair sums / sum of per-pair counts), not per pair
+            parts = jax.vmap(lambda ee, cc, kk: module.loss_parts(p, Pair(ee, cc), cfg, key=kk))
+            tot = jnp.sum(parts(e, c, keys), axis=0)
+            return tot[0] / jnp.maximum(tot[1], 1.0)
         per_pair = jax.vmap(lambda ee, cc, kk: module.loss(p, Pair(ee, cc), cfg, key=kk))
         return jnp.mean(per_pair(e, c, keys))
 
