@@ -32,6 +32,7 @@ def _choice(default: str, *allowed: str):
 class SimConfig:
     scenario: str = "normal-1"  # a name from acoid_jax.sim.SCENARIOS
     net: str = ""  # a user .net.xml(.gz); overrides the scenario's network when set
+    osm: str = ""  # a user OpenStreetMap .osm / .osm.xml, converted to sim.net (own-map.md)
     seconds: float = 60.0  # simulated seconds per run
     equipped: int = 0  # connected vehicles per run; 0 = the scenario's own number
     sensor: str = _choice("camera", "camera", "lidar360")
@@ -63,6 +64,10 @@ class ModelConfig:
     activation: str = _choice("relu", "relu", "gelu", "elu", "leaky_relu", "tanh")
     normalize: bool = True  # L2-normalise m and z (delta_n = 1.4 ~ sqrt 2 implies it)
     distance_scale: float = 5.0  # metres per unit of the spatial edge attribute e_ij
+    # The activation on the last layer too (true: Eq. 3's sigma as written, which keeps m
+    # in the positive orthant); false = a linear last layer, chosen on validation
+    # (normal-1, contrastive loss, 300 steps: node accuracy 0.872 vs 0.794; docs/model.md).
+    last_activation: bool = False
 
 
 @dataclass(frozen=True)
@@ -81,10 +86,14 @@ class TrainConfig:
     # 64 pairs 32.8-34.2 whole, 37.1-37.6 in chunks of 32. 0 = the whole batch at once;
     # used only when it divides train.batch (the default batch 32 is one chunk).
     microbatch: int = 32
-    loss: str = _choice("paper", "paper", "sun")
+    # "paper": Eqs. 14-15; "sun": Sun et al.'s circle loss; "contrastive": softmax
+    # cross-entropy of the matches + logistic covisibility (losses.py, docs/model.md).
+    loss: str = _choice("contrastive", "paper", "sun", "contrastive")
     gamma: float = 40.0
     delta_p: float = 0.2
     delta_n: float = 1.4
+    temperature: float = 0.1  # contrastive: similarity / temperature are the logits
+    covis_weight: float = 1.0  # contrastive: weight of the covisibility term
     eval_every: int = 200
     checkpoint_every: int = 500
     max_minutes: float = 0.0  # stop training after this wall time (0 = no limit)
@@ -218,6 +227,10 @@ def _net_name(v: str) -> bool:
     return v == "" or v.endswith((".net.xml", ".net.xml.gz"))
 
 
+def _osm_name(v: str) -> bool:
+    return v == "" or v.lower().endswith((".osm", ".osm.xml"))
+
+
 def _seeds(v) -> bool:
     return all(s >= 0 for s in v)
 
@@ -227,6 +240,7 @@ def _seeds(v) -> bool:
 # are checked by their type and choices alone. Floats must also be finite.
 RULES: dict[str, tuple[Any, str]] = {
     "sim.net": (_net_name, 'a .net.xml or .net.xml.gz file, or "" for the scenario\'s own'),
+    "sim.osm": (_osm_name, 'a .osm or .osm.xml file, or "" (none)'),
     "sim.seconds": (_positive, "> 0"),
     "sim.equipped": (_non_negative, ">= 0 (0 = the scenario's own number)"),
     "sim.hz": (_positive, "> 0"),
@@ -256,6 +270,8 @@ RULES: dict[str, tuple[Any, str]] = {
     "train.gamma": (_positive, "> 0"),
     "train.delta_p": (_non_negative, ">= 0"),
     "train.delta_n": (_non_negative, ">= 0"),
+    "train.temperature": (_positive, "> 0"),
+    "train.covis_weight": (_non_negative, ">= 0"),
     "train.eval_every": (_at_least_1, ">= 1"),
     "train.checkpoint_every": (_at_least_1, ">= 1"),
     "train.max_minutes": (_non_negative, ">= 0 (0 = no limit)"),
@@ -286,7 +302,9 @@ def _cross_rules(cfg: Config) -> list[str]:
             f"sharing.budget ({cfg.sharing.budget}) must not exceed data.slots "
             f"({cfg.data.slots}): a vehicle has at most data.slots nodes to send"
         )
-    if not cfg.sim.net:
+    if cfg.sim.osm and cfg.sim.net:
+        bad.append("sim.osm and sim.net: give one network, not both")
+    if not cfg.sim.net and not cfg.sim.osm:
         from acoid_jax.sim.scenarios import SCENARIOS
 
         if cfg.sim.scenario not in SCENARIOS:

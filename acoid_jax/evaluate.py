@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import checkpoint as ckpt_lib
-from acoid_jax import cli, model
+from acoid_jax import cli, diagnostics, model
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.cli import UserError
@@ -132,6 +132,11 @@ def load_checkpoint(path) -> tuple[Any, config_lib.Config, dict]:
         if "distance_scale" not in meta["config"].get("model", {}):
             # Written before the option existed: that model saw distances in metres.
             cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, distance_scale=1.0))
+        if "last_activation" not in meta["config"].get("model", {}):
+            # Written before the option existed: every layer had the activation.
+            cfg = dataclasses.replace(
+                cfg, model=dataclasses.replace(cfg.model, last_activation=True)
+            )
     except (KeyError, TypeError, ValueError) as err:
         raise ckpt_lib.CheckpointError(
             f"checkpoint {path} has unusable metadata (config/feat_dim): {err}"
@@ -380,6 +385,7 @@ def report(
     batch: int = 64,
     scale: float | None = None,
     dustbin: float = 1.0,
+    references: bool = True,
 ) -> dict:
     """CoID metrics of a trained model on `splits[cfg.eval.split]` (default "test").
 
@@ -392,7 +398,12 @@ def report(
     Returns a JSON-able dict: split, pairs, budgets, rounds, matcher, tau, tau_source
     ("val", "train" or "config"), tau_f1, tau_policy, seed, policies {policy: {col_to_ego,
     ego_to_col, both: {precision, recall, f1, bis, covis_precision, covis_recall,
-    sent_per_pair}, bytes_per_pair, f1_by_rounds}}, config, and "table" (Markdown).
+    sent_per_pair}, bytes_per_pair, f1_by_rounds}}, config, "diagnostics" {node_acc,
+    retrieval_auc}, and "table" (Markdown). With `references` (default) also "references"
+    {kind: {tau, tau_source, tau_f1, policies, diagnostics}} for the learning-free
+    references of `acoid_jax.diagnostics` (raw appearance, its temporal mean), scored by
+    the same protocol with their own τ, and "comparison" (Markdown, also appended to the
+    table) ending in a verdict line.
     """
     split = cfg.eval.split
     if split not in splits:
@@ -407,17 +418,78 @@ def report(
         pairs = val_pairs  # evaluating on the split τ was chosen on (in-sample)
     else:
         pairs = embed_split(params, cfg.model, splits[split], batch)
-    return report_from_pairs(
-        cfg,
-        pairs,
-        val_pairs=val_pairs,
-        val_name=val_name,
-        budgets=budgets,
-        policies=policies,
-        seed=seed,
-        scale=scale,
-        dustbin=dustbin,
+    kw = dict(budgets=budgets, seed=seed, scale=scale, dustbin=dustbin)
+    doc = report_from_pairs(
+        cfg, pairs, val_pairs=val_pairs, val_name=val_name, policies=policies, **kw
     )
+    doc["diagnostics"] = diagnostics.diagnose(pairs)
+    if references:
+        doc["references"] = {
+            kind: reference_report(cfg, splits, kind, split, val_name, **kw)
+            for kind in diagnostics.REFERENCES
+        }
+        doc["comparison"] = comparison_table(doc)
+        doc["table"] += "\n\n" + doc["comparison"]
+    return doc
+
+
+def reference_report(cfg, splits, kind: str, split: str, val_name: str | None, **kw) -> dict:
+    """A learning-free reference (`diagnostics.REFERENCES`) scored like the model: τ on
+    `val_name` (unless cfg.eval.tau), the policy cfg.sharing.policy, diagnostics on `split`."""
+    feats = cfg.data.features
+    pairs = diagnostics.reference_embeddings(splits[split], kind, feats)
+    val = None
+    if cfg.eval.tau is None and val_name is not None:
+        val = diagnostics.reference_embeddings(splits[val_name], kind, feats)
+    r = report_from_pairs(
+        cfg, pairs, val_pairs=val, val_name=val_name or "val", policies=[cfg.sharing.policy], **kw
+    )
+    keep = ("tau", "tau_source", "tau_f1", "policies")
+    return {k: r[k] for k in keep} | {"diagnostics": diagnostics.diagnose(pairs)}
+
+
+COMPARED = (("node_acc", "node accuracy"), ("retrieval_auc", "retrieval AUC"), ("f1", "F1"))
+
+
+def _compared_values(entry: Mapping, policy: str) -> dict[str, float | None]:
+    c2e = entry["policies"][policy]["col_to_ego"]
+    return entry["diagnostics"] | {"f1": c2e["f1"], "bis": c2e["bis"], "tau": entry["tau"]}
+
+
+def comparison_table(doc: Mapping) -> str:
+    """The trained model beside the learning-free references (Markdown), and a verdict
+    line naming every reference it does not beat on node accuracy, AUC or F1."""
+    pol = doc["tau_policy"]
+    rows = {"trained model": _compared_values(doc, pol)}
+    for kind, entry in doc["references"].items():
+        rows[diagnostics.REFERENCE_TITLES[kind]] = _compared_values(entry, pol)
+    head = (
+        f"Trained model vs learning-free references on {doc['split']} (policy {pol}, "
+        f"budgets {doc['budgets']}; F1/BIS collaborator -> ego; each with its own tau):\n\n"
+    )
+    lines = [
+        "| embeddings | node accuracy | retrieval AUC | F1 | BIS | tau |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, v in rows.items():
+        vals = [v["node_acc"], v["retrieval_auc"], v["f1"], v["bis"], v["tau"]]
+        lines.append(f"| {name} | " + " | ".join(map(_fmt, vals)) + " |")
+    model_v, losses_to = rows["trained model"], []
+    for name, v in list(rows.items())[1:]:
+        worse = [
+            label
+            for key, label in COMPARED
+            if model_v[key] is None or (v[key] is not None and model_v[key] <= v[key])
+        ]
+        if worse:
+            losses_to.append(f"{name} ({', '.join(worse)})")
+    verdict = (
+        "verdict: the trained model beats every learning-free reference on node accuracy, "
+        "retrieval AUC and F1."
+        if not losses_to
+        else "verdict: the trained model does NOT beat " + "; ".join(losses_to) + "."
+    )
+    return head + "\n".join(lines) + "\n\n" + verdict
 
 
 # --------------------------------------------------------------------------- CLI
@@ -443,6 +515,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="random policies' key")
     ap.add_argument("--batch", type=int, default=64, help="pairs per embedding chunk")
     ap.add_argument("--out", help="JSON file (default: beside the checkpoint, or runs/eval)")
+    ap.add_argument("--mcap", metavar="FILE", help="also write the scene for Foxglove (sharing.md)")
     return ap
 
 
@@ -488,6 +561,21 @@ def _from_checkpoint(args, rest) -> tuple[dict, Path]:
         scale=args.scale,
         dustbin=args.dustbin,
     )
+    if args.mcap:
+        from acoid_jax.io import coid_scene
+
+        coid_scene.write_evaluation(
+            args.mcap,
+            cfg,
+            params,
+            splits[cfg.eval.split],
+            doc,
+            budgets=budgets,
+            seed=args.seed,
+            batch=args.batch,
+            scale=args.scale,
+            dustbin=args.dustbin,
+        )
     doc["checkpoint"] = {"path": str(args.checkpoint), "step": meta.get("step")}
     doc["data"] = str(args.data)
     ck = Path(args.checkpoint)

@@ -47,7 +47,7 @@ class StepOut(NamedTuple):
 
 
 def pair_objective(params, pair: graph_lib.Pair, mcfg, tcfg) -> StepOut:
-    """Circle loss and argmax node-matching counts of one pair (current frame)."""
+    """Training loss (`tcfg.loss`) and argmax node-matching counts of one pair (current frame)."""
     # One vmap over the stacked pair: the network is compiled once, not twice.
     both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), pair.ego, pair.collab)
     m, z, _ = jax.vmap(model.embed, in_axes=(None, 0, None))(params, both, mcfg)
@@ -55,7 +55,8 @@ def pair_objective(params, pair: graph_lib.Pair, mcfg, tcfg) -> StepOut:
     corr = graph_lib.correspondence(pair)
     cov_e, cov_c = graph_lib.covisible(pair)
     mask_e, mask_c = pair.ego.mask[-1], pair.collab.mask[-1]
-    loss = losses.coid_loss(
+    loss = losses.pair_loss(
+        tcfg.loss,
         m_e[-1],
         mask_e,
         z_e,
@@ -65,10 +66,11 @@ def pair_objective(params, pair: graph_lib.Pair, mcfg, tcfg) -> StepOut:
         corr,
         cov_e,
         cov_c,
-        kind=tcfg.loss,
         gamma=tcfg.gamma,
         delta_p=tcfg.delta_p,
         delta_n=tcfg.delta_n,
+        temperature=tcfg.temperature,
+        covis_weight=tcfg.covis_weight,
     )
     hits, count = losses.node_match_accuracy(m_e[-1], mask_e, m_c[-1], mask_c, corr)
     return StepOut(loss, hits, count)
@@ -179,8 +181,12 @@ def as_pairs(d: data_lib.PairData, sharding=None) -> graph_lib.Pair:
     return jax.device_put(pair, sharding) if sharding is not None else pair
 
 
-def evaluate_split(stepper: Stepper, params, d: data_lib.PairData, batch: int) -> dict:
-    """Mean loss and node-matching accuracy over a whole split (fixed batch shape)."""
+def evaluate_split(
+    stepper: Stepper, params, d: data_lib.PairData, batch: int, mcfg=None, diagnose=True
+) -> dict:
+    """Mean loss, node accuracy and (with `mcfg` and `diagnose`) the covisibility
+    retrieval AUC (`diagnostics.retrieval_auc`) over a whole split (fixed batch shape)."""
+    diagnose = diagnose and mcfg is not None
     tot = np.zeros(3)
     for start in range(0, d.size, batch):
         idx = np.arange(start, start + batch)
@@ -189,7 +195,14 @@ def evaluate_split(stepper: Stepper, params, d: data_lib.PairData, batch: int) -
         pairs = as_pairs(chunk, stepper.batch_sharding)
         w = jax.device_put(weight, stepper.batch_sharding)
         tot += np.array([float(x) for x in stepper.evaluate(params, pairs, w)])
-    return {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
+    out = {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
+    if diagnose:
+        from acoid_jax import diagnostics, evaluate
+
+        out["retrieval_auc"] = diagnostics.retrieval_auc(
+            evaluate.embed_split(params, mcfg, d, batch)
+        )
+    return out
 
 
 # ----------------------------------------------------------------------------------
@@ -328,7 +341,7 @@ def train(
             and val_data.size
             and (done % tcfg.eval_every == 0 or done == total)
         ):
-            val = evaluate_split(stepper, params, val_data, tcfg.batch)
+            val = evaluate_split(stepper, params, val_data, tcfg.batch, mcfg)
             row |= {f"val_{k}": v for k, v in val.items()}
         history.append(row)
         if writer:
@@ -361,9 +374,9 @@ def load_dataset(cfg: config_lib.Config, data_dir: str | None, log=print):
         folder = Path(data_dir)
         manifest = data_lib.read_manifest(folder)
     else:
-        logs = data_lib.ensure_logs(cfg, log=log)
-        name = Path(cfg.sim.net).stem if cfg.sim.net else cfg.sim.scenario
-        folder, manifest = data_lib.build(logs, cfg.data, name, log=log)
+        from acoid_jax import dataset
+
+        folder, manifest = dataset.build(cfg, None, log=log)
     splits = {s: data_lib.load_split(folder / f) for s, f in manifest["splits"].items()}
     return folder, manifest, splits
 
@@ -455,7 +468,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     if jax.process_index() != 0:
         return 0
     (out / "eval.json").write_text(json.dumps(report, indent=2))
+    curve = write_learning_curve(out, cfg, splits.get("val"))
+    if curve:
+        print(f"learning curve: {curve}")
     return 0
+
+
+def write_learning_curve(out: Path, cfg: config_lib.Config, val_data) -> Path | None:
+    """learning_curve.png from out/metrics.jsonl, the references' validation levels as
+    lines; None (and a note) without the plot extra."""
+    from acoid_jax import diagnostics, plots
+
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    refs = {}
+    if val_data is not None and val_data.size:
+        for kind in diagnostics.REFERENCES:
+            emb = diagnostics.reference_embeddings(val_data, kind, cfg.data.features)
+            refs[diagnostics.REFERENCE_TITLES[kind]] = diagnostics.diagnose(emb)
+    try:
+        return plots.plot_learning_curve(rows, out / "learning_curve.png", refs)
+    except ImportError as err:
+        print(f"note: {err}", file=sys.stderr)
+        return None
 
 
 def final_report(cfg: config_lib.Config, params, splits: dict) -> dict:
@@ -466,25 +500,34 @@ def final_report(cfg: config_lib.Config, params, splits: dict) -> dict:
 
 
 def default_config() -> config_lib.Config:
-    """The embedded default: normal-1, six 40-s runs (4 train, 1 val, 1 test), the
-    paper's model size, about four minutes of training on a laptop CPU.
+    """The embedded default: normal-1, six 40-s runs (4 train, 1 val, 1 test), a small
+    model (width 64, 2 layers, in_proj 64) trained for a fixed number of steps with the
+    contrastive loss, so the same command gives the same numbers on every machine and
+    finishes within 10 minutes on a 2-core CPU (docs/training.md has the timing).
 
-    Two training settings differ from the paper's, because the paper trains 50 epochs
-    on a GPU: lr 1e-3 instead of 1e-4, and a wall-clock budget (train.max_minutes).
+    What differs from the paper, and why: the model is smaller than the supplement's
+    (width 128, 3 layers, in_proj 256: about 8x slower per step on a CPU; reachable with
+    --model.width 128 --model.layers 3 --model.in_proj 256); lr 1e-3 instead of 1e-4
+    (the paper trains 50 epochs on a GPU); the loss is the library default (contrastive,
+    chosen on validation runs; --train.loss paper for Eqs. 14-15).
     """
     return config_lib.apply_overrides(
         config_lib.Config(),
         [
             "--sim.seconds",
             "40",
+            "--model.width",
+            "64",
+            "--model.layers",
+            "2",
+            "--model.in_proj",
+            "64",
             "--train.lr",
             "1e-3",
-            "--train.max_minutes",
-            "4",
             "--train.steps",
-            "2000",
+            "1200",
             "--train.eval_every",
-            "100",
+            "200",
         ],
     )
 
