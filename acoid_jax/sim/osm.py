@@ -24,9 +24,11 @@ from acoid_jax.sim.scenarios import SimError, sumo_home
 OSM_SUFFIXES = (".osm", ".osm.xml")
 
 # netconvert options for OSM input: the usual cleanup (geometry, roundabouts, ramps,
-# clustered junctions), OSM traffic_signals nodes and guessed lights, sidewalks and
-# crossings (walkers need them), flat ground, and only edges some road user of ours can
-# use (no railways, waterways, ...).
+# clustered junctions), OSM traffic_signals nodes and guessed lights, sidewalks (up to
+# 100 km/h roads) and crossings over them too: with netconvert's default 50 km/h limits
+# an untagged secondary street (100 km/h in its OSM type map) gets neither, and on a
+# 10x10 grid of such streets 288 of 343 random walks found no route. Then flat ground,
+# and only edges some road user of ours can use (no railways, waterways, ...).
 NETCONVERT_OPTIONS = (
     "--geometry.remove",
     "--roundabouts.guess",
@@ -37,7 +39,12 @@ NETCONVERT_OPTIONS = (
     "--tls.join",
     "--tls.guess",
     "--sidewalks.guess",
+    "--sidewalks.guess.max-speed",  # main streets too (netconvert's default: <= 50 km/h)
+    "28",
+    "--osm.sidewalks",  # and the sidewalks the map itself tags
     "--crossings.guess",
+    "--crossings.guess.speed-threshold",  # likewise: else no crossing over a main street
+    "28",
     "--osm.elevation",
     "false",
     "--keep-edges.by-vclass",
