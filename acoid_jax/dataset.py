@@ -57,12 +57,23 @@ def logs_from_args(args) -> dict[str, list[Path]] | None:
     return out
 
 
+def network_name(cfg) -> str:
+    """The dataset's default name: the user's network or map file, else the scenario."""
+    if cfg.sim.osm:
+        from acoid_jax.sim.osm import stem
+
+        return stem(cfg.sim.osm)
+    if cfg.sim.net:
+        return Path(cfg.sim.net).name.split(".net.xml")[0]
+    return cfg.sim.scenario
+
+
 def build(cfg, logs: dict[str, list[Path]] | None, name: str | None = None, *, log=print):
     """(folder, manifest): the dataset of `logs`, or of cfg's scenario runs when None."""
     if logs is None:
         cli.check_sim(cfg)
         logs = data_lib.ensure_logs(cfg, log=log)
-        default = Path(cfg.sim.net).name.split(".net.xml")[0] if cfg.sim.net else cfg.sim.scenario
+        default = network_name(cfg)
     else:
         default = "logs"
     return data_lib.build(logs, cfg.data, name or default, log=log)

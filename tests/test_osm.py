@@ -145,7 +145,7 @@ def test_osm_to_metrics_table(tmp_path, capsys):
     assert (sim_out / f"{stem}.net.xml").is_file() and (sim_out / f"{stem}_s0.mcap").is_file()
 
     logs, cache = tmp_path / "logs", tmp_path / "cache"
-    argv = ["--sim.osm", src, "--sim.seconds", "6", "--sim.workers", "1", "--name", "town"]
+    argv = ["--sim.osm", src, "--sim.seconds", "6", "--sim.workers", "1"]  # name: the map
     argv += ["--sim.logs", str(logs), "--data.cache", str(cache)]
     argv += ["--data.train_seeds", "0", "--data.val_seeds", "1", "--data.test_seeds", "2"]
     argv += ["--data.window", "3", "--data.slots", "12"]
