@@ -14,11 +14,12 @@ precomputed embeddings (`--embeddings E.npz [--val-embeddings V.npz]`). Then eit
 Like every command it takes `--config FILE` and `--section.key value`; the config is the
 checkpoint's (checkpoint mode, its [model] kept) or the defaults (embeddings mode), then
 the file, then the overrides, then the flags below, which only override config values:
-`--rounds` = sharing.rounds, `--tau` = eval.tau, `--method` = eval.matcher, `--scale` =
-eval.scale, `--split` = eval.split. τ, when not given, is chosen on validation at the
-config's operating point (sharing.budget × sharing.rounds, sharing.policy), as
-`python -m acoid_jax.evaluate` does. The resolved config is saved as config.toml beside
-the outputs.
+`--tau` = eval.tau, `--method` = eval.matcher, `--scale` = eval.scale, `--split` =
+eval.split; `--rounds R` sets the range of the sweep, 1..R (default sharing.rounds). τ,
+when not given, is chosen on validation at the config's operating point (sharing.budget
+× sharing.rounds, sharing.policy), as `python -m acoid_jax.evaluate` does, so a sweep and
+an evaluation of one config use the same τ. The resolved config is saved as config.toml
+beside the outputs.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--budgets", "--budget", dest="budgets", help="k per round swept (default: 1:k_max)"
     )
-    ap.add_argument("--rounds", type=int, help="interactions 1..R (sharing.rounds)")
+    ap.add_argument("--rounds", type=int, help="interactions 1..R (default: sharing.rounds)")
     ap.add_argument("--tau", type=float, help="threshold (eval.tau; none: best F1 on val)")
     ap.add_argument("--method", "--matcher", dest="method", choices=("softmax", "sinkhorn"))
     ap.add_argument("--scale", type=float, help="inverse temperature on A (eval.scale)")
@@ -80,7 +81,6 @@ def _parser() -> argparse.ArgumentParser:
 
 # The flags that are config values: (flag attribute, section, key).
 CONFIG_FLAGS = (
-    ("rounds", "sharing", "rounds"),
     ("tau", "eval", "tau"),
     ("method", "eval", "matcher"),
     ("scale", "eval", "scale"),
@@ -153,10 +153,9 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _run_sweep(args, inp: dict, out: Path) -> int:
     budgets = parse_budgets(args.budgets)
     key = jax.random.key(args.seed)
-    rounds = inp["cfg"].sharing.rounds
     rows, f1 = [], []
     for pol in inp["policies"]:
-        fn = make_sweep_fn(rounds, pol, pair_batch=args.pair_batch, **inp["kw"])
+        fn = make_sweep_fn(args.rounds, pol, pair_batch=args.pair_batch, **inp["kw"])
         res = fn(inp["pairs"], jnp.asarray(budgets, jnp.int32), key, jnp.float32(inp["tau"]))
         rows.extend(_metric_rows(pol, res))
         f1.append(np.asarray(res.metrics.f1[..., 2]))
@@ -175,8 +174,7 @@ def _run_trace(args, inp: dict, out: Path) -> int:
     k_max = min(inp["kw"].get("k_max") or k_slots, k_slots)
     bps = inp["bps"]
     try:
-        rounds = inp["cfg"].sharing.rounds
-        tr = budgets_from_bandwidth(bps, fps=args.fps, dim=dim, rounds=rounds, k_max=k_max)
+        tr = budgets_from_bandwidth(bps, fps=args.fps, dim=dim, rounds=args.rounds, k_max=k_max)
     except ValueError as e:  # negative or non-finite bandwidth, bad --fps
         raise UserError(str(e)) from None
     rows, f1s = [], []
@@ -213,7 +211,7 @@ def _cfg(args, inp: dict) -> dict:
     inputs' info, the τ used and the resolved config."""
     cfg = inp["cfg"]
     d = dict(vars(args))
-    d.update(rounds=cfg.sharing.rounds, tau=cfg.eval.tau, method=cfg.eval.matcher)
+    d.update(tau=cfg.eval.tau, method=cfg.eval.matcher)
     d.update(scale=cfg.eval.scale, split=cfg.eval.split)
     d.update(inp["info"])
     d["tau_used"] = float(inp["tau"])
@@ -305,9 +303,9 @@ def _checkpoint_inputs(args, rest) -> dict:
 
 def load_inputs(args, rest: Sequence[str] = ()) -> dict:
     """Everything the user gave, checked, then embedded (checkpoint mode) and τ resolved:
-    {cfg, pairs, policies, kw (sweep options), tau, info}; `args.budgets` gets its
-    default. Input errors are user errors (one line, exit 2); nothing is computed before
-    every input has been read."""
+    {cfg, pairs, policies, kw (sweep options), tau, info}; `args.budgets` and
+    `args.rounds` get their defaults. Input errors are user errors (one line, exit 2);
+    nothing is computed before every input has been read."""
     try:
         if (args.rounds is not None and args.rounds < 1) or args.window < 1 or args.batch < 1:
             raise ValueError("--rounds, --window and --batch must be >= 1")
@@ -317,6 +315,8 @@ def load_inputs(args, rest: Sequence[str] = ()) -> dict:
         inp = _checkpoint_inputs(args, rest) if args.checkpoint else _embedding_inputs(args, rest)
         if args.budgets is None:
             args.budgets = f"1:{inp['cfg'].sharing.k_max}"
+        if args.rounds is None:
+            args.rounds = inp["cfg"].sharing.rounds
         if args.trace:  # read the trace before any embedding work
             n = inp["data"].size if "data" in inp else int(inp["pairs"].ego.m.shape[0])
             inp["bps"] = _load_trace(args.trace, n, args.seed)

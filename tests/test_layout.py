@@ -6,7 +6,8 @@ top-level `if`/`try`/`with` or class body, but not `if __name__ == "__main__"` o
 `if TYPE_CHECKING` blocks, nor function bodies), and the full one that also counts the
 imports inside functions (deferred on purpose: heavy or optional modules, command
 modules reached from a core module's script block). The import-time graph must have no
-cycle; the cycles of the full graph are printed, not failed on.
+cycle, the core (CORE) may import only the core and `config`, and no module may import a
+command module (COMMANDS); the cycles of the full graph are printed, not failed on.
 
 Size: every module over SOFT_LIMIT lines outside acoid_jax/sim/ is printed, and none may
 exceed CEILING, which is set to the largest such module on the day this test was written
@@ -21,6 +22,14 @@ PACKAGE = Path(__file__).resolve().parents[1] / "acoid_jax"
 ROOT = PACKAGE.name
 SOFT_LIMIT = 400  # lines; STYLE.md: modules of one concept, roughly 100-400 lines
 CEILING = 631  # the largest module outside sim/ when this test was written; only lower it
+
+# The layers of docs/architecture.md. Core: pure JAX over one example; it may import the
+# core and `config` (frozen dataclasses, no I/O). Commands: imported by no module.
+CORE = {
+    f"{ROOT}.{m}"
+    for m in ("graph nn model losses optim sharing matching metrics pose fusion sweep".split())
+}
+COMMANDS = {f"{ROOT}.{m}" for m in ("simulate", "dataset", "_sweep_cli")}
 
 
 def _modules() -> dict[str, Path]:
@@ -151,6 +160,18 @@ def test_graph_sees_known_edges():
 def test_no_import_cycle_at_import_time():
     found = cycles(import_graph(deferred=False))
     assert not found, f"import-time cycles: {found}"
+
+
+def test_core_imports_only_core():
+    g = import_graph(deferred=False)
+    bad = {m: sorted(g[m] - CORE - {f"{ROOT}.config"}) for m in CORE}
+    assert not any(bad.values()), f"core modules importing the layers above: {bad}"
+
+
+def test_commands_are_imported_by_no_module():
+    g = import_graph(deferred=False)
+    bad = {m: sorted(g[m] & COMMANDS) for m in g if g[m] & COMMANDS}
+    assert not bad, f"modules importing command modules at import time: {bad}"
 
 
 def test_report_cycles_through_deferred_imports(capsys):
