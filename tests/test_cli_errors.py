@@ -196,3 +196,56 @@ def test_metrics_have_each_step_once_after_resume(datasets, tmp_path):
     res = train.train(cfg, tr, None, run, quiet=True, resume=True)
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert res.step == 8 and steps == list(range(1, 9)), steps
+
+
+def test_metrics_have_each_step_once_after_a_real_kill_9(datasets, tmp_path):
+    """A training process killed with SIGKILL after its first checkpoints, then resumed:
+    every step appears once in metrics.jsonl, and the resumed run reaches the same
+    parameters as one that was never interrupted."""
+    import signal
+    import textwrap
+    import time
+
+    import numpy as np
+
+    from acoid_jax import checkpoint
+
+    run, ds = tmp_path / "run", datasets / "ds8"
+    args = [*TINY, "--train.steps", "100000", "--train.checkpoint_every", "3"]
+    script = textwrap.dedent(
+        f"""
+        from acoid_jax import config as C, data, train
+        cfg = C.apply_overrides(C.Config(), {args!r})
+        train.train(cfg, data.load_split({str(ds / "train.npz")!r}), None, {str(run)!r},
+                    quiet=True)
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=tmp_path)
+    metrics = run / "metrics.jsonl"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:  # wait for a checkpoint and some rows past it
+        if (run / train.CHECKPOINT).is_file() and metrics.is_file():
+            if len(metrics.read_text().splitlines()) >= 8:
+                break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    _, meta = checkpoint.read(run / train.CHECKPOINT)
+    at = int(meta["step"])
+    assert at >= 3 and at % 3 == 0
+    cfg = C.apply_overrides(C.Config(), [*TINY, "--train.steps", str(at + 4)])
+    tr = data.load_split(ds / "train.npz")
+    res = train.train(cfg, tr, None, run, quiet=True, resume=True)
+    steps = [json.loads(line)["step"] for line in metrics.read_text().splitlines()]
+    assert steps == list(range(1, at + 5)), (at, steps)
+    straight = train.train(cfg, tr, None, tmp_path / "straight", quiet=True)
+    for a, b in zip(jax_leaves(res.params), jax_leaves(straight.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def jax_leaves(tree):
+    import jax
+    import numpy as np
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
