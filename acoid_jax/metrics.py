@@ -50,7 +50,8 @@ class PairCounts(NamedTuple):
     query: jax.Array  # [..., 2] int32 the sender's valid current-frame slots
     covis: jax.Array  # [..., 2] int32 the sender's covisible nodes
     covis_sent: jax.Array  # [..., 2] int32 covisible nodes among the sent ones
-    bytes_sent: jax.Array  # [...] int32 link bytes (both senders, round 0 included)
+    bytes_sent: jax.Array  # [...] int32 link bytes (both senders, round 0 included; a node
+    #   carries its position, sharing.node_bytes)
 
 
 class Metrics(NamedTuple):

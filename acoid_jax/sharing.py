@@ -28,6 +28,7 @@ from jax import lax
 
 POLICIES = ("ours", "ours_ne", "random")
 LAMBDA = 0.9  # the supplement's λ (Eq. 12)
+POS_FLOATS = 3  # a shared node carries its position (x, y, z) in the sender's frame
 COL, EGO = 0, 1  # sender index: the collaborator sends in rounds 1, 3, 5, ...
 
 
@@ -66,6 +67,7 @@ class ShareResult(NamedTuple):
     count_col: jax.Array  # [R] int32 nodes the collaborator sent in round r (0 in ego rounds)
     count_ego: jax.Array  # [R] int32 nodes the ego sent in round r (0 in collaborator rounds)
     bytes_sent: jax.Array  # [R] int32 link bytes through round r, round 0's z exchange included
+    #   (a node: its embedding and its position, `node_bytes`; a z: `embedding_bytes`)
 
 
 class BudgetTrace(NamedTuple):
@@ -95,8 +97,17 @@ def budgets_from_list(ks, k_max: int) -> np.ndarray:
 
 
 def embedding_bytes(dim: int, itemsize: int = 4) -> int:
-    """Bytes of one embedding on the wire: D float32s = 4·D bytes."""
+    """Bytes of one embedding on the wire: D float32s = 4·D bytes (a graph embedding z)."""
     return int(dim) * int(itemsize)
+
+
+def node_bytes(dim: int, itemsize: int = 4, pos_floats: int = POS_FLOATS) -> int:
+    """Bytes of one shared node on the wire: its embedding and its position in the
+    sender's frame, (D + pos_floats)·itemsize (4·(D + 3) by default; the receiver needs
+    the position to place the object, docs/pose.md). `pos_floats=0`: embeddings only."""
+    if pos_floats < 0:
+        raise ValueError(f"pos_floats must be >= 0, got {pos_floats}")
+    return (int(dim) + int(pos_floats)) * int(itemsize)
 
 
 def budgets_from_bandwidth(
@@ -108,14 +119,16 @@ def budgets_from_bandwidth(
     k_max: int,
     resend_z: bool = True,
     itemsize: int = 4,
+    pos_floats: int = POS_FLOATS,
 ) -> BudgetTrace:
     """Convert a bandwidth series (bytes/s, one value per frame) to node budgets `[T, R]`.
 
     One frame's exchange may use `bytes_per_s / fps` bytes. Round 0 costs two graph
-    embeddings; each sending round costs k_r node embeddings plus, with `resend_z`
-    (Algorithm 1, line 9), the sender's z. The remaining embedding slots are spread over the
-    R rounds (earlier rounds get the remainder), then clipped to k_max; `capacity` keeps
-    the unclipped value so a clip is visible.
+    embeddings z (`embedding_bytes`); each sending round costs k_r nodes (`node_bytes`:
+    embedding + `pos_floats` position floats) plus, with `resend_z` (Algorithm 1, line 9),
+    the sender's z. What is left after the z overhead is floor-divided into nodes, spread
+    over the R rounds (earlier rounds get the remainder), then clipped to k_max;
+    `capacity` keeps the unclipped value so a clip is visible.
     """
     bps = np.asarray(bytes_per_s, dtype=np.float64).reshape(-1)
     if fps <= 0 or dim <= 0 or rounds <= 0:
@@ -123,9 +136,9 @@ def budgets_from_bandwidth(
     if (bps < 0).any() or not np.isfinite(bps).all():
         raise ValueError("bandwidth must be finite and non-negative")
     per_frame = bps / fps
-    slots = np.floor(per_frame / embedding_bytes(dim, itemsize)).astype(np.int64)
-    overhead = 2 + (rounds if resend_z else 0)
-    total = np.maximum(slots - overhead, 0)
+    overhead = (2 + (rounds if resend_z else 0)) * embedding_bytes(dim, itemsize)
+    node = node_bytes(dim, itemsize, pos_floats)
+    total = np.floor(np.maximum(per_frame - overhead, 0.0) / node).astype(np.int64)
     r = np.arange(rounds)
     cap = total[:, None] // rounds + (r[None, :] < (total[:, None] % rounds))
     return BudgetTrace(
@@ -222,12 +235,14 @@ def share_from_geometry(
     dim: int = 0,
     itemsize: int = 4,
     resend_z: bool = True,
+    pos_floats: int = POS_FLOATS,
 ) -> ShareResult:
     """Run rounds 1..R (R = len(budgets)) in one `lax.scan`.
 
     budgets: [R] int, nodes allowed in round r (0 <= k_r <= k_max).
     key: PRNG key, required by `random` and `ours_ne`; split once per round.
-    dim: embedding width D for the byte count (0 counts no bytes).
+    dim: embedding width D for the byte count (0 counts no bytes at all); a sent node
+    costs `node_bytes(dim, itemsize, pos_floats)`, a z `embedding_bytes(dim, itemsize)`.
     """
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
@@ -240,6 +255,7 @@ def share_from_geometry(
     budgets = jnp.asarray(budgets, jnp.int32)
     rounds = budgets.shape[0]
     emb = embedding_bytes(dim, itemsize)
+    node = node_bytes(dim, itemsize, pos_floats) if dim else 0
 
     def step(sent, xs):
         r, k, rkey = xs
@@ -257,7 +273,8 @@ def share_from_geometry(
     count_col = jnp.where(s == COL, count, 0)
     count_ego = jnp.where(s == EGO, count, 0)
     z_per_round = 1 if resend_z else 0
-    bytes_sent = emb * (2 + jnp.cumsum(count + z_per_round)).astype(jnp.int32)
+    z_bytes = emb * (2 + z_per_round * (jnp.arange(rounds) + 1))
+    bytes_sent = (z_bytes + node * jnp.cumsum(count)).astype(jnp.int32)
     return ShareResult(sent[:, COL], sent[:, EGO], count_col, count_ego, bytes_sent)
 
 
@@ -270,8 +287,10 @@ def share(
     k_max: int | None = None,
     lam: float = LAMBDA,
     resend_z: bool = True,
+    pos_floats: int = POS_FLOATS,
 ) -> ShareResult:
-    """The interactive protocol for one pair: budgets [R] int -> sets after every round."""
+    """The interactive protocol for one pair: budgets [R] int -> sets after every round.
+    Bytes as `share_from_geometry` with D and the itemsize of `pair.ego.m`."""
     return share_from_geometry(
         pair_geometry(pair),
         budgets,
@@ -282,6 +301,7 @@ def share(
         dim=pair.ego.m.shape[-1],
         itemsize=pair.ego.m.dtype.itemsize,
         resend_z=resend_z,
+        pos_floats=pos_floats,
     )
 
 

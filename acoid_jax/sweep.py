@@ -39,6 +39,7 @@ from acoid_jax.metrics import (
 from acoid_jax.sharing import (
     LAMBDA,
     POLICIES,
+    POS_FLOATS,
     PairEmbeddings,
     pair_geometry,
     share_from_geometry,
@@ -76,6 +77,7 @@ def _counts_one_budget(pair, geom, full: Match | None, budgets, key, tau, cfg) -
         dim=pair.ego.m.shape[-1],
         itemsize=pair.ego.m.dtype.itemsize,
         resend_z=cfg["resend_z"],
+        pos_floats=cfg["pos_floats"],
     )
     kw = cfg["match_kw"]
 
@@ -105,10 +107,17 @@ def _pair_sweep(pair, budgets, key, tau, cfg) -> PairCounts:
     return jax.vmap(lambda b: _counts_one_budget(pair, geom, full, b, key, tau, cfg))(budgets)
 
 
-def _config(policy, k_max, lam, resend_z, match_kw):
+def _config(policy, k_max, lam, resend_z, match_kw, pos_floats=POS_FLOATS):
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
-    return dict(policy=policy, k_max=k_max, lam=lam, resend_z=resend_z, match_kw=match_kw)
+    return dict(
+        policy=policy,
+        k_max=k_max,
+        lam=lam,
+        resend_z=resend_z,
+        pos_floats=pos_floats,
+        match_kw=match_kw,
+    )
 
 
 def _as_round_budgets(budgets, rounds: int) -> jax.Array:
@@ -127,6 +136,7 @@ def sweep_embeddings(
     k_max: int | None = None,
     lam: float = LAMBDA,
     resend_z: bool = True,
+    pos_floats: int = POS_FLOATS,
     pair_batch: int | None = None,
     **match_kw,
 ) -> SweepResult:
@@ -135,10 +145,11 @@ def sweep_embeddings(
     pairs: PairEmbeddings with a leading pair axis P; budgets: [B_k] int (k per round) or
     [B_k, R]; rounds: static R; key: one PRNG key (split per pair); tau: threshold.
     pair_batch: map over pairs in chunks of this size (memory) instead of one vmap.
+    resend_z, pos_floats: the byte count (`sharing.share_from_geometry`).
     match_kw: `method`, `scale`, `dustbin`, `iters` of `matching.correspondence_probs`.
     Returns Metrics with fields [B_k, R, 3]: index r is "after r + 1 rounds".
     """
-    cfg = _config(policy, k_max, lam, resend_z, match_kw)
+    cfg = _config(policy, k_max, lam, resend_z, match_kw, pos_floats)
     b = _as_round_budgets(budgets, rounds)
     n_pairs = pairs.ego.m.shape[0]
     keys = jax.random.split(key, n_pairs)
@@ -183,6 +194,7 @@ def trace_embeddings(
     k_max: int | None = None,
     lam: float = LAMBDA,
     resend_z: bool = True,
+    pos_floats: int = POS_FLOATS,
     **match_kw,
 ) -> TraceResult:
     """Dynamic bandwidth: one pair per frame `[T, ...]`, budgets `[T, R]` per frame.
@@ -190,7 +202,7 @@ def trace_embeddings(
     P/R/F1 at each frame pool the counts of the last `window` frames (one pair per frame
     is too noisy to plot); the counts of every frame are returned as they are.
     """
-    cfg = _config(policy, k_max, lam, resend_z, match_kw)
+    cfg = _config(policy, k_max, lam, resend_z, match_kw, pos_floats)
     budgets = jnp.asarray(budgets, jnp.int32)
     keys = jax.random.split(key, pairs.ego.m.shape[0])
 

@@ -14,6 +14,8 @@ from acoid_jax.sharing import (
     budgets_from_bandwidth,
     budgets_from_list,
     constant_budgets,
+    embedding_bytes,
+    node_bytes,
     senders,
     share,
     synthetic_bandwidth,
@@ -129,8 +131,10 @@ def test_hand_checked_protocol():
     assert sent_col.tolist() == [[0, 0, 1, 0], [0, 0, 1, 0], [1, 0, 1, 0]]
     assert sent_ego.tolist() == [[0, 0, 0, 0], [0, 1, 0, 0], [0, 1, 0, 0]]
     assert res.count_col.tolist() == [1, 0, 1] and res.count_ego.tolist() == [0, 1, 0]
-    # bytes: round 0 two z's, then every round k nodes + the sender's z, 4·D bytes each
-    assert res.bytes_sent.tolist() == [24 * 4, 24 * 6, 24 * 8]
+    # bytes: round 0 two z's (4·D each), then every round its k = 1 node (4·(D + 3): the
+    # embedding and the position) + the sender's z
+    z, node = 4 * 6, 4 * (6 + 3)  # D = 6
+    assert res.bytes_sent.tolist() == [3 * z + node, 4 * z + 2 * node, 5 * z + 3 * node]
 
     c = coid(pair, res.sent_col[-1], res.sent_ego[-1], 0.4)
     assert np.asarray(c.col_to_ego.matched).tolist() == [True, False, True, False]
@@ -171,15 +175,53 @@ def test_random_needs_a_key_and_unknown_policy_fails():
 
 
 def test_budgets_from_bandwidth_by_hand():
-    # D = 128 -> 512 bytes an embedding; 10 fps; 15 embeddings a frame; overhead 2 + R = 5
-    bps = np.array([10 * 512 * 15, 10 * 512 * 15 + 511, 0.0, 10 * 512 * 100])
+    # D = 128: a z is 4·128 = 512 bytes, a node 4·(128 + 3) = 524; 10 fps; R = 3, so the
+    # z overhead of a frame is (2 + R)·512 bytes and the rest is whole nodes
+    z, node = 512, 524
+    frame = 5 * z + 10 * node  # exactly 10 nodes after the overhead
+    bps = 10 * np.array([frame, frame + node - 1, 0.0, 5 * z + 95 * node])
     tr = budgets_from_bandwidth(bps, fps=10, dim=128, rounds=3, k_max=8)
     assert tr.budgets.tolist() == [[4, 3, 3], [4, 3, 3], [0, 0, 0], [8, 8, 8]]
-    assert tr.capacity[3].tolist() == [32, 32, 31]  # 95 slots over 3 rounds, clip visible
+    assert tr.capacity[3].tolist() == [32, 32, 31]  # 95 nodes over 3 rounds, clip visible
     no_z = budgets_from_bandwidth(bps[:1], fps=10, dim=128, rounds=3, k_max=8, resend_z=False)
-    assert no_z.budgets.tolist() == [[5, 4, 4]]
+    assert no_z.budgets.sum() == (3 * z + 10 * node) // node  # only round 0's 2 z's
+    # pos_floats=0: embeddings only, the rule before positions travelled (15 slots - 5)
+    old = budgets_from_bandwidth([10 * 512 * 15], fps=10, dim=128, rounds=3, k_max=8, pos_floats=0)
+    assert old.budgets.tolist() == [[4, 3, 3]]
     with pytest.raises(ValueError):
         budgets_from_bandwidth([-1.0], fps=10, dim=128, rounds=3, k_max=8)
+
+
+@pytest.mark.parametrize("resend_z", [True, False])
+@pytest.mark.parametrize("pos_floats", [0, 3])
+def test_bytes_rule_nodes_carry_positions(resend_z, pos_floats):
+    """bytes after round r = (2 + r·resend_z)·4D (the z's) + Σ sent·4(D + pos_floats) (each
+    node: embedding + position), and a bandwidth budget's exchange fits its frame's bytes
+    with no room for one more node."""
+    assert embedding_bytes(D) == 4 * D and node_bytes(D) == 4 * (D + 3)
+    assert node_bytes(D, itemsize=2, pos_floats=0) == embedding_bytes(D, itemsize=2)
+    with pytest.raises(ValueError):
+        node_bytes(D, pos_floats=-1)
+    z, node = embedding_bytes(D), node_bytes(D, pos_floats=pos_floats)
+    for seed in range(3):
+        pair = _random_pair(seed)
+        budgets = jnp.asarray([2, 0, 3, 1])
+        res = share(pair, budgets, policy="ours", resend_z=resend_z, pos_floats=pos_floats)
+        sent = np.cumsum(np.asarray(res.count_col) + np.asarray(res.count_ego))
+        n_z = 2 + (np.arange(1, R + 1) if resend_z else 0)
+        np.testing.assert_array_equal(res.bytes_sent, n_z * z + sent * node)
+    # a budget from bandwidth fills its frame: no room for one more node (no clip here:
+    # k_max = 2 per round, and the hand pair has 4 valid nodes a side, so all are sent)
+    z6, node6 = embedding_bytes(6), node_bytes(6, pos_floats=pos_floats)
+    overhead = (5 if resend_z else 2) * z6
+    kw = dict(resend_z=resend_z, pos_floats=pos_floats)
+    for n_nodes in range(7):
+        for extra in (0, node6 - 1):
+            frame = overhead + n_nodes * node6 + extra
+            tr = budgets_from_bandwidth([10.0 * frame], fps=10, dim=6, rounds=3, k_max=2, **kw)
+            assert tr.budgets.sum() == n_nodes
+            used = int(share(_hand_pair(), tr.budgets[0], **kw).bytes_sent[-1])
+            assert used <= frame < used + node6
 
 
 def test_budget_lists_and_synthetic_trace():
