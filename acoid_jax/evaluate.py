@@ -10,6 +10,8 @@ or from precomputed per-pair embeddings (arrays as in `acoid_jax.sweep`):
 
     python -m acoid_jax.evaluate --embeddings E.npz [--val-embeddings V.npz] --budget 4
 
+`--pose` adds the relative pose and fusion metrics (`acoid_jax.pose_eval`, docs/pose.md).
+
 Library side, used by `train.py` at the end of training:
 
 * `embed_split(params, model_cfg, data)` -> PairEmbeddings of the current frame, one
@@ -36,12 +38,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import checkpoint as ckpt_lib
-from acoid_jax import cli, diagnostics, model
+from acoid_jax import cli, diagnostics, model, pose_eval
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.cli import UserError
 from acoid_jax.matching import ThresholdChoice
 from acoid_jax.metrics import DIRECTIONS
+from acoid_jax.report_tables import (  # noqa: F401 (COMPARED, _fmt, _tau_note: old callers)
+    COMPARED,
+    _fmt,
+    _tau_note,
+    comparison_table,
+    pose_table,
+    table,
+)
 from acoid_jax.sharing import LAMBDA, POLICIES, Embeddings, PairEmbeddings, budgets_from_list
 from acoid_jax.sweep import make_sweep_fn, validation_threshold
 from acoid_jax.sweep_inputs import load_embeddings, parse_budgets, parse_policies
@@ -280,50 +290,6 @@ def evaluate_pairs(
     return out
 
 
-def _fmt(x) -> str:
-    return "n/a" if x is None else f"{x:.4f}"
-
-
-def table(doc: Mapping) -> str:
-    """The Markdown metrics table of a report: one row per policy."""
-    head = (
-        f"CoID on {doc['split']}: {doc['pairs']} pairs, budgets {doc['budgets']} "
-        f"({doc['rounds']} rounds), {doc['matcher']} matcher, tau = {doc['tau']:.3f} "
-        f"({_tau_note(doc)})\n"
-        "precision/recall/F1/BIS: collaborator -> ego (the paper's query direction); "
-        "'both' pools the two directions.\n\n"
-    )
-    cols = (
-        "policy",
-        "precision",
-        "recall",
-        "F1",
-        "BIS",
-        "F1 both",
-        "BIS both",
-        "BIS ego->col",
-        "covis P",
-        "covis R",
-        "nodes/pair",
-        "bytes/pair",
-    )
-    lines = ["| " + " | ".join(cols) + " |", "|---" + "|---:" * (len(cols) - 1) + "|"]
-    for pol, e in doc["policies"].items():
-        c2e, both, e2c = e["col_to_ego"], e["both"], e["ego_to_col"]
-        vals = [c2e["precision"], c2e["recall"], c2e["f1"], c2e["bis"], both["f1"], both["bis"]]
-        vals += [e2c["bis"], both["covis_precision"], both["covis_recall"]]
-        row = [pol, *map(_fmt, vals), f"{both['sent_per_pair']:.1f}", f"{e['bytes_per_pair']:.0f}"]
-        lines.append("| " + " | ".join(row) + " |")
-    return head + "\n".join(lines)
-
-
-def _tau_note(doc: Mapping) -> str:
-    src = doc["tau_source"]
-    if src in ("val", "train"):
-        return f"best F1 {doc['tau_f1']:.3f} on {src}, policy {doc['tau_policy']}"
-    return {"config": "given", "default": "default, no validation data"}.get(src, src)
-
-
 def report_from_pairs(
     cfg: config_lib.Config,
     pairs: PairEmbeddings,
@@ -448,50 +414,6 @@ def reference_report(cfg, splits, kind: str, split: str, val_name: str | None, *
     return {k: r[k] for k in keep} | {"diagnostics": diagnostics.diagnose(pairs)}
 
 
-COMPARED = (("node_acc", "node accuracy"), ("retrieval_auc", "retrieval AUC"), ("f1", "F1"))
-
-
-def _compared_values(entry: Mapping, policy: str) -> dict[str, float | None]:
-    c2e = entry["policies"][policy]["col_to_ego"]
-    return entry["diagnostics"] | {"f1": c2e["f1"], "bis": c2e["bis"], "tau": entry["tau"]}
-
-
-def comparison_table(doc: Mapping) -> str:
-    """The trained model beside the learning-free references (Markdown), and a verdict
-    line naming every reference it does not beat on node accuracy, AUC or F1."""
-    pol = doc["tau_policy"]
-    rows = {"trained model": _compared_values(doc, pol)}
-    for kind, entry in doc["references"].items():
-        rows[diagnostics.REFERENCE_TITLES[kind]] = _compared_values(entry, pol)
-    head = (
-        f"Trained model vs learning-free references on {doc['split']} (policy {pol}, "
-        f"budgets {doc['budgets']}; F1/BIS collaborator -> ego; each with its own tau):\n\n"
-    )
-    lines = [
-        "| embeddings | node accuracy | retrieval AUC | F1 | BIS | tau |",
-        "|---|---:|---:|---:|---:|---:|",
-    ]
-    for name, v in rows.items():
-        vals = [v["node_acc"], v["retrieval_auc"], v["f1"], v["bis"], v["tau"]]
-        lines.append(f"| {name} | " + " | ".join(map(_fmt, vals)) + " |")
-    model_v, losses_to = rows["trained model"], []
-    for name, v in list(rows.items())[1:]:
-        worse = [
-            label
-            for key, label in COMPARED
-            if model_v[key] is None or (v[key] is not None and model_v[key] <= v[key])
-        ]
-        if worse:
-            losses_to.append(f"{name} ({', '.join(worse)})")
-    verdict = (
-        "verdict: the trained model beats every learning-free reference on node accuracy, "
-        "retrieval AUC and F1."
-        if not losses_to
-        else "verdict: the trained model does NOT beat " + "; ".join(losses_to) + "."
-    )
-    return head + "\n".join(lines) + "\n\n" + verdict
-
-
 # --------------------------------------------------------------------------- CLI
 
 
@@ -516,6 +438,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch", type=int, default=64, help="pairs per embedding chunk")
     ap.add_argument("--out", help="JSON file (default: beside the checkpoint, or runs/eval)")
     ap.add_argument("--mcap", metavar="FILE", help="also write the scene for Foxglove (sharing.md)")
+    ap.add_argument("--pose", action="store_true", help="also relative pose + fusion (pose.md)")
     return ap
 
 
@@ -550,6 +473,8 @@ def _from_checkpoint(args, rest) -> tuple[dict, Path]:
         raise UserError(str(e)) from None
     names = [cfg.eval.split] + (["val"] if cfg.eval.tau is None else [])
     splits, _ = load_eval_splits(args.data, names, meta, args.checkpoint)
+    if args.pose:  # no poses in the dataset: say so before the evaluation runs
+        pose_eval.pose_inputs(splits[cfg.eval.split])
     doc = report(
         cfg,
         params,
@@ -576,6 +501,13 @@ def _from_checkpoint(args, rest) -> tuple[dict, Path]:
             scale=args.scale,
             dustbin=args.dustbin,
         )
+    if args.pose:
+        test = splits[cfg.eval.split]
+        scale = cfg.eval.scale if args.scale is None else args.scale
+        kw = match_options(cfg.eval.matcher, scale, args.dustbin)
+        pairs = embed_split(params, cfg.model, test, args.batch)
+        doc["pose"] = pose_eval.report_pose(cfg, pairs, test, doc, seed=args.seed, **kw)
+        doc["table"] += "\n\n" + pose_table(doc)
     doc["checkpoint"] = {"path": str(args.checkpoint), "step": meta.get("step")}
     doc["data"] = str(args.data)
     ck = Path(args.checkpoint)
@@ -587,6 +519,8 @@ def _from_embeddings(args, rest) -> tuple[dict, Path]:
     cfg = config_lib.resolve(args.config, rest)
     if args.data:
         raise UserError("--data goes with --checkpoint, not --embeddings")
+    if args.pose:
+        raise UserError("--pose needs --checkpoint and --data (positions and poses)")
     try:
         pairs = load_embeddings(args.embeddings)
         cfg, budgets = _apply_flags(cfg, args)

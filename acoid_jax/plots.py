@@ -24,10 +24,13 @@ def _pyplot():
     return plt
 
 
-def plot_sweep_heatmaps(f1: np.ndarray, budgets: np.ndarray, policies: Sequence[str], path) -> Path:
+def plot_sweep_heatmaps(
+    f1: np.ndarray, budgets: np.ndarray, policies: Sequence[str], path, label: str = "F1"
+) -> Path:
     """Fig. 4: F1 over bandwidth (nodes per round) × interactions, one panel per policy.
 
-    f1: [n_policies, B_k, R]; budgets: [B_k]. Returns the written path.
+    f1: [n_policies, B_k, R] (or another score, named by `label`: e.g. pose success);
+    budgets: [B_k]. Returns the written path.
     """
     plt = _pyplot()
     f1 = np.asarray(f1)
@@ -49,7 +52,7 @@ def plot_sweep_heatmaps(f1: np.ndarray, budgets: np.ndarray, policies: Sequence[
         step = max(1, len(budgets) // 8)
         ax.set_yticks(range(0, len(budgets), step), [str(b) for b in budgets[::step]])
     axes[0, 0].set_ylabel("bandwidth (nodes per round)")
-    fig.colorbar(im, ax=axes[0].tolist(), label="F1")
+    fig.colorbar(im, ax=axes[0].tolist(), label=label)
     return _save(fig, plt, path)
 
 

@@ -1,0 +1,395 @@
+"""Pose and fusion metrics of an evaluation (issue 15, item 4): how well the ego places
+the collaborator, and its objects, from the correspondences of the final CoID.
+
+Per pair, at an operating point (per-round budgets, policy, τ, matcher): the sharing
+rounds (`sharing.share_from_geometry`, the same per-pair keys as `evaluate`, so the sent
+sets are the evaluation's) -> after every round the collaborator -> ego match
+(`matching.match`) -> `pose.correspondences_from_match` on the current-frame positions ->
+`pose.ransac_2d` (one key per pair) -> `pose.pose_error` against `pose.relative_pose` of
+the logged global poses, and the fused list (`fusion.fuse`, `fusion.fusion_quality`).
+All of it is one `jit(vmap(vmap(...)))` program over pairs and budgets (the round axis
+from the protocol's scan), compiled once per shape and option set; budgets and τ are
+traced. The host then reduces with `pose.pose_summary` and sums the fusion counts.
+
+This is a library module (host side): `pose_inputs` reads a `data.PairData`, the
+functions below jit the core. `report_pose` is what `python -m acoid_jax.evaluate
+--pose` adds to the report (for every policy of the report); `pose_grid` is the
+budget × rounds grid of a Fig. 4-style heat map (`plot_pose_grid`). See docs/pose.md.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acoid_jax import data as data_lib
+from acoid_jax.fusion import FusionQuality, fuse, fusion_quality
+from acoid_jax.matching import match
+from acoid_jax.pose import (
+    apply,
+    correspondences_from_match,
+    pose_error,
+    pose_summary,
+    ransac_2d,
+    relative_pose,
+)
+from acoid_jax.sharing import LAMBDA, POLICIES, PairEmbeddings, pair_geometry, share_from_geometry
+
+FUSION_SUMS = (
+    "n_fused",
+    "n_added",
+    "duplicates",
+    "gained",
+    "n_merged",
+    "n_merged_correct",
+    "merged_err_sum",
+    "n_merged_rows",
+)
+
+
+class PoseOptions(NamedTuple):
+    """The pose solve and its success test (hashable: part of the program's cache key)."""
+
+    iters: int = 64  # RANSAC hypotheses (static)
+    inlier_m: float = 1.0  # RANSAC inlier threshold, metres
+    min_inliers: int = 3  # fewer inliers: no estimate
+    t_thresh: float = 1.0  # success: translation error below this (metres) ...
+    yaw_thresh_deg: float = 5.0  # ... and yaw error below this (degrees)
+    gain_m: float = 1.0  # an added object counts as gained within this of its true place
+    inliers_only: bool = True  # fuse merges only RANSAC's inliers (others are added)
+
+
+class PoseInputs(NamedTuple):
+    """What the pose needs beside the embeddings, per pair (from `pose_inputs`)."""
+
+    ego_pos: jax.Array  # [P, O, 2] float32 ego current-frame positions (own frame)
+    col_pos: jax.Array  # [P, O, 2] float32 collaborator current-frame positions (own frame)
+    ego_pose: jax.Array  # [P, 3] float32 (x, y, yaw) of the ego, x, y relative to itself (0)
+    col_pose: jax.Array  # [P, 3] float32 (x, y, yaw) of the collaborator, x, y relative to the ego
+
+
+class PairPose(NamedTuple):
+    """Device outputs per pair (leading axes [P, B_k, R] from the program)."""
+
+    t_err: jax.Array  # [] float metres, ‖t_est − t_true‖ (meaningful where ok)
+    yaw_err: jax.Array  # [] float radians in [0, π]
+    ok: jax.Array  # [] bool an estimate exists
+    n_corr: jax.Array  # [] int32 correspondences (matched received nodes)
+    n_inliers: jax.Array  # [] int32 RANSAC's best inlier count
+    fusion: FusionQuality  # of the fused list with the estimated pose
+
+
+class PoseGrid(NamedTuple):
+    """Host summary over pairs of every (budget, interaction count): arrays [B_k, R]."""
+
+    budgets: np.ndarray  # [B_k, R] int32 per-round budgets
+    success_rate: np.ndarray  # [B_k, R]
+    no_estimate_rate: np.ndarray  # [B_k, R]
+    median_t_err: np.ndarray  # [B_k, R] metres (nan where no pair has an estimate)
+    median_yaw_err_deg: np.ndarray  # [B_k, R]
+    fusion: dict  # {FUSION_SUMS name: [B_k, R] sums over pairs}
+    n_pairs: int
+
+
+def pose_inputs(data: data_lib.PairData) -> PoseInputs:
+    """Current-frame positions and the ground-truth poses of every pair of `data`.
+
+    The global poses are made relative to the ego's position in float64 before the cast
+    to float32 (global coordinates of a few km would lose centimetres). Raises
+    `data.DataError` when the dataset has no poses (built before they were saved).
+    """
+    if data.ego_pose is None or data.col_pose is None:
+        raise data_lib.DataError(
+            "pose metrics need the vehicles' ground-truth poses (ego_pose, col_pose), and "
+            "this dataset has none (built before they were saved): delete its folder and "
+            "build it again"
+        )
+    e = np.asarray(data.ego_pose, np.float64)[:, [0, 1, 3]]
+    c = np.asarray(data.col_pose, np.float64)[:, [0, 1, 3]]
+    c[:, :2] -= e[:, :2]
+    e[:, :2] = 0.0
+    return PoseInputs(
+        ego_pos=jnp.asarray(np.asarray(data.ego.pos)[:, -1, :, :2], jnp.float32),
+        col_pos=jnp.asarray(np.asarray(data.collab.pos)[:, -1, :, :2], jnp.float32),
+        ego_pose=jnp.asarray(e, jnp.float32),
+        col_pose=jnp.asarray(c, jnp.float32),
+    )
+
+
+# --------------------------------------------------------------------------- device
+
+
+def _pair_round(pair, inp, received, key, tau, opts: PoseOptions, match_kw) -> PairPose:
+    """One pair after one round: received [O] the collaborator nodes the ego holds."""
+    ego, col = pair.ego, pair.col
+    m = match(ego.m, ego.mask, col.m, received, tau, **match_kw)  # collaborator -> ego
+    corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
+    est = ransac_2d(
+        corr.src,
+        corr.dst,
+        corr.valid,
+        key,
+        iters=opts.iters,
+        inlier_m=opts.inlier_m,
+        min_inliers=opts.min_inliers,
+    )
+    true = relative_pose(inp.ego_pose, inp.col_pose)
+    t_err, yaw_err = pose_error(est.pose, true)
+    m_fuse = m._replace(matched=m.matched & est.inliers) if opts.inliers_only else m
+    fused = fuse(inp.ego_pos, ego.mask, inp.col_pos, received, m_fuse, est.pose)
+    q = fusion_quality(
+        fused,
+        inp.ego_pos,
+        ego.obj,
+        col.obj,
+        col_ref=apply(true, inp.col_pos),
+        gain_m=opts.gain_m,
+    )
+    n_corr = corr.valid.sum(dtype=jnp.int32)
+    return PairPose(t_err, yaw_err, est.ok, n_corr, est.n_inliers, q)
+
+
+def _pair_grid(pair, inp, budgets, key, tau, cfg) -> PairPose:
+    """PairPose [B_k, R] of one pair: the same sharing key as `sweep` (per pair, every
+    budget), the RANSAC key folded from it (common random numbers across budgets)."""
+    geom = pair_geometry(pair)
+    rkey = jax.random.fold_in(key, 1)
+
+    def one_budget(b):
+        res = share_from_geometry(
+            geom, b, policy=cfg["policy"], key=key, k_max=cfg["k_max"], lam=cfg["lam"]
+        )
+        return jax.vmap(
+            lambda recv: _pair_round(pair, inp, recv, rkey, tau, cfg["opts"], cfg["match_kw"])
+        )(res.sent_col)
+
+    return jax.vmap(one_budget)(budgets)
+
+
+def pose_embeddings(
+    pairs: PairEmbeddings,
+    inputs: PoseInputs,
+    budgets: jax.Array,
+    policy: str,
+    key: jax.Array,
+    tau: float | jax.Array,
+    *,
+    k_max: int | None = None,
+    lam: float = LAMBDA,
+    options: PoseOptions = PoseOptions(),
+    pair_batch: int | None = None,
+    **match_kw,
+) -> PairPose:
+    """PairPose with leading axes [P, B_k, R] for budgets [B_k, R] (not jitted here).
+
+    key: one PRNG key, split per pair as `sweep.sweep_embeddings` does. pair_batch: map
+    over pairs in chunks of this size (memory: RANSAC holds [iters, O] per cell)."""
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {POLICIES}")
+    cfg = dict(policy=policy, k_max=k_max, lam=lam, opts=options, match_kw=match_kw)
+    b = jnp.asarray(budgets, jnp.int32)
+    keys = jax.random.split(key, pairs.ego.m.shape[0])
+    per_pair = lambda x: _pair_grid(x[0], x[1], b, x[2], tau, cfg)  # noqa: E731
+    if pair_batch is None:
+        return jax.vmap(per_pair)((pairs, inputs, keys))
+    return jax.lax.map(per_pair, (pairs, inputs, keys), batch_size=pair_batch)
+
+
+_TRACES = [0]
+
+
+@functools.lru_cache(maxsize=32)
+def _program(policy: str, k_max, lam: float, options: PoseOptions, pair_batch, match_items):
+    kw = dict(match_items)
+
+    def run(pairs, inputs, budgets, key, tau):
+        _TRACES[0] += 1  # Python side effect: once per trace, not per call
+        return pose_embeddings(
+            pairs,
+            inputs,
+            budgets,
+            policy,
+            key,
+            tau,
+            k_max=k_max,
+            lam=lam,
+            options=options,
+            pair_batch=pair_batch,
+            **kw,
+        )
+
+    return jax.jit(run)
+
+
+def n_traces() -> int:
+    """How often a pose program was traced, all option sets together (tests)."""
+    return _TRACES[0]
+
+
+# --------------------------------------------------------------------------- host
+
+
+def _check(pairs: PairEmbeddings, inputs: PoseInputs) -> None:
+    p, o = pairs.col.m.shape[:2]
+    if inputs.col_pos.shape[:2] != (p, o) or inputs.ego_pos.shape[:2] != pairs.ego.m.shape[:2]:
+        raise ValueError(
+            f"embeddings ({p} pairs, {o} slots) and pose inputs "
+            f"{tuple(inputs.col_pos.shape[:2])} are not of the same pairs"
+        )
+
+
+def pose_grid(
+    data: data_lib.PairData | PoseInputs,
+    pairs: PairEmbeddings,
+    budgets,
+    rounds: int,
+    policy: str,
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int | None = None,
+    lam: float = LAMBDA,
+    options: PoseOptions = PoseOptions(),
+    pair_batch: int | None = None,
+    **match_kw,
+) -> PoseGrid:
+    """Pose success and fusion over every (budget, interaction count 1..R).
+
+    data: the PairData the embeddings `pairs` were computed from (or its `pose_inputs`);
+    budgets: [B_k] k per round or [B_k, R]; the random policies use `key(seed)` split per
+    pair, as `evaluate` does. One compiled program per shape (budgets, τ traced).
+    """
+    inputs = data if isinstance(data, PoseInputs) else pose_inputs(data)
+    _check(pairs, inputs)
+    b = np.asarray(budgets, np.int32)
+    b = np.broadcast_to(b[:, None], (b.shape[0], rounds)) if b.ndim == 1 else b
+    if b.shape[1] != rounds:
+        raise ValueError(f"budgets have {b.shape[1]} rounds, expected {rounds}")
+    fn = _program(policy, k_max, float(lam), options, pair_batch, tuple(sorted(match_kw.items())))
+    out = fn(pairs, inputs, jnp.asarray(b), jax.random.key(seed), jnp.float32(tau))
+    out = jax.tree.map(np.asarray, out)  # [P, B_k, R]
+    shape = b.shape
+    stats = np.full((4, *shape), np.nan)
+    for i in np.ndindex(*shape):
+        s = pose_summary(
+            out.t_err[(slice(None), *i)],
+            out.yaw_err[(slice(None), *i)],
+            out.ok[(slice(None), *i)],
+            t_thresh=options.t_thresh,
+            yaw_thresh_deg=options.yaw_thresh_deg,
+        )
+        stats[(slice(None), *i)] = (
+            s.success_rate,
+            s.no_estimate_rate,
+            s.median_t_err,
+            s.median_yaw_err_deg,
+        )
+    fusion = {k: getattr(out.fusion, k).sum(0) for k in FUSION_SUMS}
+    fusion["n_corr"] = out.n_corr.sum(0)
+    fusion["n_inliers"] = out.n_inliers.sum(0)
+    return PoseGrid(np.array(b), *stats, fusion=fusion, n_pairs=int(out.ok.shape[0]))
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def pose_metrics(
+    data: data_lib.PairData | PoseInputs,
+    pairs: PairEmbeddings,
+    budgets,
+    policy: str,
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int | None = None,
+    lam: float = LAMBDA,
+    options: PoseOptions = PoseOptions(),
+    **match_kw,
+) -> dict:
+    """JSON-able pose and fusion metrics after the last of R = len(budgets) rounds.
+
+    Keys: pairs, success_rate, no_estimate_rate, median_t_err_m, median_yaw_err_deg
+    (over the pairs with an estimate; None when none has one), t_thresh_m,
+    yaw_thresh_deg, success_by_rounds [R], correspondences_per_pair, inliers_per_pair,
+    and fusion {n_fused, n_added, duplicates, gained, n_merged, n_merged_correct,
+    n_merged_rows: sums over pairs; merged_err_m: the mean position error of merged rows}
+    for the collaborator -> ego direction.
+    """
+    b = np.asarray(budgets, np.int32).reshape(1, -1)
+    g = pose_grid(
+        data,
+        pairs,
+        b,
+        b.shape[1],
+        policy,
+        tau,
+        seed=seed,
+        k_max=k_max,
+        lam=lam,
+        options=options,
+        **match_kw,
+    )
+    f = {k: v[0, -1] for k, v in g.fusion.items()}
+    n = g.n_pairs
+    return {
+        "pairs": n,
+        "success_rate": _num(g.success_rate[0, -1]),
+        "no_estimate_rate": _num(g.no_estimate_rate[0, -1]),
+        "median_t_err_m": _num(g.median_t_err[0, -1]),
+        "median_yaw_err_deg": _num(g.median_yaw_err_deg[0, -1]),
+        "t_thresh_m": float(options.t_thresh),
+        "yaw_thresh_deg": float(options.yaw_thresh_deg),
+        "success_by_rounds": [_num(x) for x in g.success_rate[0]],
+        "correspondences_per_pair": float(f["n_corr"]) / n,
+        "inliers_per_pair": float(f["n_inliers"]) / n,
+        "fusion": {k: int(f[k]) for k in FUSION_SUMS if k != "merged_err_sum"}
+        | {
+            "merged_err_m": _num(f["merged_err_sum"] / f["n_merged_rows"])
+            if f["n_merged_rows"]
+            else None
+        },
+    }
+
+
+def report_pose(
+    cfg,
+    pairs: PairEmbeddings,
+    data: data_lib.PairData | PoseInputs,
+    doc: Mapping,
+    *,
+    policies: Sequence[str] | None = None,
+    seed: int = 0,
+    options: PoseOptions = PoseOptions(),
+    **match_kw,
+) -> dict:
+    """{policy: `pose_metrics`} at an `evaluate.report` `doc`'s operating point (its
+    budgets and τ; `cfg.sharing` k_max and λ; every policy of the doc by default) for the
+    embeddings `pairs` of the evaluated split `data`; match_kw as `evaluate.match_options`
+    gives them for the report's matcher."""
+    inputs = data if isinstance(data, PoseInputs) else pose_inputs(data)
+    common = dict(seed=seed, k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, options=options)
+    return {
+        pol: pose_metrics(
+            inputs, pairs, doc["budgets"], pol, float(doc["tau"]), **common, **match_kw
+        )
+        for pol in (policies or list(doc["policies"]))
+    }
+
+
+def plot_pose_grid(grids: Mapping[str, PoseGrid], path):
+    """Fig. 4-style heat map of pose success over budget (nodes per round) × rounds, one
+    panel per policy ({policy: PoseGrid} of one budget list); the `plot` extra."""
+    from acoid_jax import plots
+
+    first = next(iter(grids.values()))
+    success = np.stack([g.success_rate for g in grids.values()])
+    return plots.plot_sweep_heatmaps(
+        success, first.budgets[:, 0], list(grids), path, label="pose success"
+    )
