@@ -11,8 +11,8 @@ command module (COMMANDS); the cycles of the full graph are printed, not failed 
 
 Size: every module over SOFT_LIMIT lines outside acoid_jax/sim/ is printed, and none may
 exceed CEILING, which is set to the largest such module on the day this test was written
-(evaluate.py, 631 lines): the ceiling can only go down. Lower it when the largest module
-shrinks; never raise it.
+(evaluate.py, 631 lines; 565 once the report tables moved out): the ceiling can only go
+down. Lower it when the largest module shrinks; never raise it.
 """
 
 import ast
@@ -21,7 +21,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "acoid_jax"
 ROOT = PACKAGE.name
 SOFT_LIMIT = 400  # lines; STYLE.md: modules of one concept, roughly 100-400 lines
-CEILING = 631  # the largest module outside sim/ when this test was written; only lower it
+CEILING = 565  # the largest module outside sim/ when this test was written; only lower it
 
 # The layers of docs/architecture.md. Core: pure JAX over one example; it may import the
 # core and `config` (frozen dataclasses, no I/O). Commands: imported by no module.
