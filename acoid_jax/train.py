@@ -503,7 +503,8 @@ def default_config() -> config_lib.Config:
     """The embedded default: normal-1, six 40-s runs (4 train, 1 val, 1 test), a small
     model (width 64, 2 layers, in_proj 64) trained for a fixed number of steps with the
     contrastive loss, so the same command gives the same numbers on every machine and
-    finishes within 10 minutes on a 2-core CPU (docs/training.md has the timing).
+    finishes within 10 minutes on a 2-core CPU (docs/training.md has the timing). 800
+    steps: where the validation node accuracy peaked in 1,200 (docs/model.md).
 
     What differs from the paper, and why: the model is smaller than the supplement's
     (width 128, 3 layers, in_proj 256: about 8x slower per step on a CPU; reachable with
@@ -525,9 +526,9 @@ def default_config() -> config_lib.Config:
             "--train.lr",
             "1e-3",
             "--train.steps",
-            "1200",
+            "800",
             "--train.eval_every",
-            "200",
+            "100",
         ],
     )
 
