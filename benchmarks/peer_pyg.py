@@ -195,8 +195,10 @@ def build_peer(cfg: ModelConfig, feat_dim: int):
             )
             x = self.proj(data["x"])
             beta = None
-            for conv, sem in zip(self.convs, self.sems, strict=True):
-                h = act(conv({"n": x}, ei, edge_attr_dict=ea)["n"])  # [N, 2, D]
+            last = len(self.convs) - 1
+            for i, (conv, sem) in enumerate(zip(self.convs, self.sems, strict=True)):
+                h = conv({"n": x}, ei, edge_attr_dict=ea)["n"]  # [N, 2, D]
+                h = act(h) if i < last or cfg.last_activation else h  # as model.embed
                 beta = sem(h, inc, batch, nb)
                 x = (beta[batch][:, :, None] * h).sum(1)
             m = l2n(x) if cfg.normalize else x
@@ -435,7 +437,7 @@ def check_agreement(
         "beta": float(np.max(np.abs(np.asarray(beta) - pb))),
     }
     if grads:
-        tcfg = TrainConfig()
+        tcfg = TrainConfig(loss="paper")  # the loss the peer ports (coid_loss, paper form)
         vg = jax.jit(jax.value_and_grad(train.batch_objective, has_aux=True), static_argnums=(2, 3))
         (loss, _), gr = vg(params, pairs, cfg, tcfg)
         net.zero_grad()
@@ -464,7 +466,7 @@ def check_agreement(
 def bench(batches, threads: int, min_time: float, min_reps: int, train_batches) -> dict:
     torch, pyg = _require_torch()
     torch.set_num_threads(threads)
-    cfg, tcfg = PAPER, TrainConfig()
+    cfg, tcfg = PAPER, TrainConfig(loss="paper")  # the peer ports the paper form
     params = init_params(jax.random.key(0), cfg, F)
     net = build_peer(cfg, F)
     copy_weights(params, net)

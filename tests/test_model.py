@@ -1,5 +1,6 @@
 """The heterogeneous attention model: shapes, masking, permutation, dense reference."""
 
+import dataclasses
 import math
 
 import jax
@@ -188,8 +189,9 @@ def _softmax_rows(logits, adj):
     return out
 
 
-def dense_attention(p, x, adj, attr, heads):
-    """TransformerConv with an explicit [N, N, width] edge-feature tensor.
+def dense_attention(p, x, adj, attr, heads, relu=True):
+    """TransformerConv with an explicit [N, N, width] edge-feature tensor (and a ReLU
+    unless `relu` is off: the linear last layer of `model.last_activation = false`).
 
     x: [N, Din], adj: [N, N] bool (i <- j), attr: [N, N]
     """
@@ -204,7 +206,8 @@ def dense_attention(p, x, adj, attr, heads):
     logits = np.einsum("ihd,ijhd->hij", q, k) / math.sqrt(d)
     alpha = _softmax_rows(logits, adj)  # [H, N, N]
     out = np.einsum("hij,ijhd->ihd", alpha, v).reshape(n, width)
-    return np.maximum(_lin(p["W_skip"], x) + out, 0.0)
+    h = _lin(p["W_skip"], x) + out
+    return np.maximum(h, 0.0) if relu else h
 
 
 def dense_asap(p, x, adj_loops, valid, ratio):
@@ -242,9 +245,10 @@ def dense_embed(params, g: STGraph, cfg):
     t_attr = (tt[None, :] - tt[:, None]).astype(np.float64)  # t_j - t_i
     x = np.where(valid[:, None], np.asarray(g.feat, np.float64).reshape(t * o, -1), 0.0)
     x = _lin(p["proj"], x)
-    for layer in p["layers"]:
-        hs = dense_attention(layer["spat"], x, spat & ~eye, s_attr, cfg.heads)
-        ht = dense_attention(layer["temp"], x, temp & ~eye, t_attr, cfg.heads)
+    for i, layer in enumerate(p["layers"]):
+        relu = i < len(p["layers"]) - 1 or cfg.last_activation
+        hs = dense_attention(layer["spat"], x, spat & ~eye, s_attr, cfg.heads, relu)
+        ht = dense_attention(layer["temp"], x, temp & ~eye, t_attr, cfg.heads, relu)
         w = []
         for h, adj in ((hs, spat & ~eye), (ht, temp & ~eye)):
             inc = adj.any(1)
@@ -259,11 +263,12 @@ def dense_embed(params, g: STGraph, cfg):
     return m.reshape(t, o, -1), z / np.linalg.norm(z), beta
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_grid_model_matches_dense_reference(params, seed):
+@pytest.mark.parametrize("seed,last_activation", [(0, False), (1, False), (2, True)])
+def test_grid_model_matches_dense_reference(params, seed, last_activation):
     g = random_graph(20 + seed, p_valid=0.6)
-    m, z, beta = jembed(params, g)
-    m_ref, z_ref, beta_ref = dense_embed(params, g, CFG)
+    cfg = dataclasses.replace(CFG, last_activation=last_activation)
+    m, z, beta = jembed(params, g, cfg)
+    m_ref, z_ref, beta_ref = dense_embed(params, g, cfg)
     np.testing.assert_allclose(beta, beta_ref, atol=1e-5)
     np.testing.assert_allclose(m, m_ref, atol=1e-5)
     np.testing.assert_allclose(z, z_ref, atol=1e-5)

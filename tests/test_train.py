@@ -203,10 +203,13 @@ SHARDED = textwrap.dedent(
     scale = max(float(np.abs(np.asarray(g)).max()) for g in gb)
     for x, y in zip(ga, gb):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5 * scale)
-    # Adam's first step is lr * g / (|g| + eps): for |g| near eps it amplifies
-    # reduction-order rounding, so parameters agree to a fraction of lr, not bitwise.
-    for x, y in zip(pa, pb):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=0.1 * cfg.train.lr)
+    # Adam's first step is lr * g / (|g| + eps): where g is only reduction-order rounding
+    # its sign (so a step of +-lr) is noise; elsewhere parameters agree to 0.1 lr.
+    lr = cfg.train.lr
+    for x, y, g in zip(pa, pb, gb):
+        real = np.abs(np.asarray(g)) > 1e-3 * scale
+        d = np.abs(np.asarray(x) - np.asarray(y))
+        assert np.all(d[real] <= 0.1 * lr) and np.all(d <= 2.0 * lr + 1e-7), d.max()
     print("sharded ok", la)
     """
 )
