@@ -7,7 +7,8 @@ For each T the dataset is rebuilt from the same logs with `data.window = T`, our
 is trained once per seed, τ chosen on validation and the test run scored at k = 4, R = 3.
 One seed's spread in Table I (BIS ± 0.1) is as large as the differences between windows,
 so the figure is the mean ± std over seeds. Writes experiments/results/
-fig5_temporal{,-quick}.csv (one row per T and seed), fig5_temporal{,-quick}-mean.csv
+fig5_temporal{,-quick}.csv (one row per T and seed, with node accuracy, retrieval AUC
+and the temporal-mean reference's values at that T), fig5_temporal{,-quick}-mean.csv
 (mean and std per T) and .png.
 """
 
@@ -24,6 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C  # noqa: E402
 
+COLUMNS = (*C.METRICS, *C.DIAGNOSTICS)  # per run: P, R, F1, BIS, node accuracy, AUC
+
 
 def summarise(rows: list[dict], windows: list[int]) -> list[dict]:
     """Per window: mean and sample std (0 for one seed) of every metric over the seeds."""
@@ -31,7 +34,7 @@ def summarise(rows: list[dict], windows: list[int]) -> list[dict]:
     for t in windows:
         mine = [r for r in rows if r["window"] == t]
         row = {"window": t, "seeds": len(mine)}
-        for m in C.METRICS:
+        for m in (*COLUMNS, *(f"ref_mean_{c}" for c in COLUMNS)):
             v = np.array([r[m] for r in mine], float)
             row[f"{m}_mean"] = float(v.mean())
             row[f"{m}_std"] = float(v.std(ddof=1)) if len(v) > 1 else 0.0
@@ -44,6 +47,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenario", default="normal-1")
     p.add_argument("--windows", default=None, help="comma list (default 1..8; quick 1,3)")
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick 0)")
+    p.add_argument("--tag", default=None, help="output name (default fig5_temporal[-quick])")
     args = p.parse_args(argv)
     base = C.sizes_from(args)
     windows = [
@@ -51,7 +55,7 @@ def main(argv=None) -> int:
     ]
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = "fig5_temporal-quick" if args.quick else "fig5_temporal"
+    tag = args.tag or ("fig5_temporal-quick" if args.quick else "fig5_temporal")
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     rows, t0 = [], time.perf_counter()
     for t in windows:
@@ -61,9 +65,14 @@ def main(argv=None) -> int:
         for seed in seeds:
             run_dir = work / "runs" / tag / f"T{t}-s{seed}"
             got = C.run_ours(cfg, splits, run_dir, seed, log=print)
-            rows.append({"window": t, "seed": seed, **{m: got["ours"][m] for m in C.METRICS}})
+            ref = got["ref_appearance_mean"]  # the learning-free level at this T
+            rows.append(
+                {"window": t, "seed": seed, **{m: got["ours"][m] for m in COLUMNS}}
+                | {f"ref_mean_{m}": ref[m] for m in COLUMNS}
+            )
             print(f"T={t} seed {seed}: BIS {got['ours']['bis']:.4f}, F1 {got['ours']['f1']:.4f}")
-    C.write_csv(out / f"{tag}.csv", rows, ["window", "seed", *C.METRICS])
+    refs = [f"ref_mean_{m}" for m in COLUMNS]
+    C.write_csv(out / f"{tag}.csv", rows, ["window", "seed", *COLUMNS, *refs])
     summary = summarise(rows, windows)
     C.write_csv(out / f"{tag}-mean.csv", summary)
     try:

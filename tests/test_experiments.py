@@ -73,7 +73,7 @@ def test_table1_quick_all_scenarios(tmp_path):
     )
     got = rows(tmp_path / "r" / "table1-quick.csv")
     assert {r["scenario"] for r in got} == {"normal-1", "normal-2", "normal-3", "crowd"}
-    assert len(got) == 4 * 5
+    assert len(got) == 4 * (5 + 2)  # 5 methods and the 2 learning-free references
 
 
 @pytest.mark.slow
