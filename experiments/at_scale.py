@@ -1,0 +1,78 @@
+"""Every method on one large dataset: ours, baselines and the learning-free references.
+
+    python experiments/at_scale.py --data data/cache/normal-1-<hash> --methods ours,bdgm \\
+        --steps 1600 --baseline-steps 1600 --batch 32 --tag normal-1-scale
+
+The dataset comes from `python -m acoid_jax.dataset` (its train / val / test splits);
+every method trains with the same batches budget, τ is chosen on the validation split,
+and the test split is scored once, at k = 4 nodes per round and R = 3 rounds (the
+paper's operating point). Writes experiments/results/at_scale-<tag>.{csv,md}.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common as C  # noqa: E402
+
+from acoid_jax import evaluate as eval_lib  # noqa: E402
+
+
+def parse(argv):
+    p = C.experiment_parser(__doc__)
+    p.add_argument("--data", required=True, help="a built dataset folder")
+    p.add_argument("--methods", default=",".join(C.METHODS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tag", default=None)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    sizes = C.sizes_from(args)
+    work, out = Path(args.work), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tag = args.tag or Path(args.data).name
+    splits, _ = eval_lib.load_splits(args.data, ("train", "val", "test"))
+    cfg = C.scenario_config("normal-1", sizes, logs=work / "logs", cache=work / "cache")
+    methods = args.methods.split(",")
+    rows, t0 = [], time.perf_counter()
+    if {"ours", "ours_ne"} & set(methods):
+        got = C.run_ours(cfg, splits, work / "runs" / f"at_scale-{tag}", args.seed)
+        names = [m for m in ("ours", "ours_ne") if m in methods] + list(C.REFERENCE_METHODS)
+        rows += [{"method": m, "seed": args.seed, **got[m]} for m in names]
+    for name in [m for m in methods if m not in ("ours", "ours_ne")]:
+        rows.append(
+            {
+                "method": name,
+                "seed": args.seed,
+                **C.run_baseline(name, cfg, splits, args.seed, sizes),
+            }
+        )
+    fields = ["method", "seed", *C.METRICS, "tau", *C.DIAGNOSTICS]
+    C.write_csv(out / f"at_scale-{tag}.csv", rows, fields)
+    lines = [
+        f"# Every method on {args.data} ({splits['train'].size} training pairs)",
+        "",
+        f"Command: `python experiments/at_scale.py {' '.join(argv or sys.argv[1:])}`; sizes "
+        f"{sizes}; seed {args.seed}; wall {(time.perf_counter() - t0) / 60:.1f} min. "
+        "Test split, collaborator -> ego, k = 4, R = 3, tau from the validation split.",
+        "",
+        "| method | precision | recall | F1 | BIS | node accuracy |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        acc = f"{r['node_acc']:.4f}" if "node_acc" in r else "n/a"
+        vals = " | ".join(f"{r[k]:.4f}" for k in C.METRICS)
+        lines.append(f"| {r['method']} | {vals} | {acc} |")
+    (out / f"at_scale-{tag}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
