@@ -118,19 +118,11 @@ def test_train_out_below_a_file(tmp_path):
 
 def test_train_on_a_corrupt_log(tmp_path, run_dir):
     """A bit flip in the metadata record's "appearance_dim" (the KeyError of issue 14)."""
-    from acoid_jax.sim import Demand, ScenarioSpec, StaticConfig, run_scenario
+    from _tiny import TINY_SCENE
 
-    spec = ScenarioSpec(
-        name="tiny",
-        net="grid",
-        net_args=("--grid.number", "3", "--grid.length", "80"),
-        demand=Demand(car=1.5, truck=None, bus=None, bicycle=6.0, pedestrian=1.5),
-        static=StaticConfig(lamp_spacing=20.0),
-        equipped=3,
-        warmup=15.0,
-        route_radius=(20.0, 80.0),
-    )
-    summary = run_scenario(spec, 1.0, 0, str(tmp_path / "sim"), scene_hz=0)
+    from acoid_jax.sim import run_scenario
+
+    summary = run_scenario(TINY_SCENE, 1.0, 0, str(tmp_path / "sim"), scene_hz=0)
     blob = bytearray(open(summary["path"], "rb").read())
     blob[blob.index(b'"appearance_dim"') + 3] ^= 1
     args = ["--sim.logs", str(tmp_path / "logs"), "--sim.seconds", "1", *TINY]

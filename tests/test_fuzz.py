@@ -20,6 +20,7 @@ import zlib
 import jax
 import numpy as np
 import pytest
+from _tiny import TINY_SCENE
 
 from acoid_jax import checkpoint, data, model, train
 from acoid_jax import config as C
@@ -31,18 +32,9 @@ from acoid_jax.io import (
     read_metadata,
     read_summary,
 )
-from acoid_jax.sim import Demand, ScenarioSpec, StaticConfig, run_scenario
+from acoid_jax.sim import run_scenario
 
-TINY = ScenarioSpec(  # as tests/test_sim.py: the smallest scene that has pairs
-    name="tiny",
-    net="grid",
-    net_args=("--grid.number", "3", "--grid.length", "80"),
-    demand=Demand(car=1.5, truck=None, bus=None, bicycle=6.0, pedestrian=1.5),
-    static=StaticConfig(lamp_spacing=20.0),
-    equipped=3,
-    warmup=15.0,
-    route_radius=(20.0, 80.0),
-)
+TINY = TINY_SCENE  # the smallest scene that has pairs
 MAGIC = b"\x89MCAP0\r\n"
 OPCODES = {
     0x01: "header",

@@ -12,22 +12,14 @@ import sys
 import numpy as np
 import pytest
 from _schema_check import check
+from _tiny import TINY_SCENE
 
 from acoid_jax.io import LogError, iter_frames, iter_messages, read_metadata, read_summary
 from acoid_jax.io.schemas import decode_f32
-from acoid_jax.sim import SCENARIOS, Demand, ScenarioSpec, SimError, StaticConfig, run_scenario
+from acoid_jax.sim import SCENARIOS, SimError, run_scenario
 from acoid_jax.sim.sensor import CLASS_NAMES
 
-TINY = ScenarioSpec(
-    name="tiny",
-    net="grid",
-    net_args=("--grid.number", "3", "--grid.length", "80"),
-    demand=Demand(car=1.5, truck=None, bus=None, bicycle=6.0, pedestrian=1.5),
-    static=StaticConfig(lamp_spacing=20.0),
-    equipped=3,
-    warmup=15.0,
-    route_radius=(20.0, 80.0),
-)
+TINY = TINY_SCENE
 
 
 @pytest.fixture(scope="module")
