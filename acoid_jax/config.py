@@ -5,23 +5,24 @@ order of precedence, from the command line, a TOML file, then the defaults here
 (the paper's supplement where it fixes a number). Every user error -- an unknown
 section or key, a value of the wrong type, a choice not allowed -- raises
 :class:`ConfigError` with one message naming the key and what is allowed; the CLIs
-turn it into that message and exit code 2.
+turn it into that message and exit code 2. The checks themselves (types, choices,
+ranges, cross-field rules) are `acoid_jax.config_rules`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A bad configuration value or key, with a message meant for the user."""
+from acoid_jax.config_rules import (  # noqa: F401 (RULES: re-exported, docs/configuration.md)
+    RULES,
+    ConfigError,
+    check,
+    set_field,
+)
 
 
 def _choice(default: str, *allowed: str):
@@ -134,206 +135,12 @@ class Config:
 SECTIONS = {f.name: f.type for f in dataclasses.fields(Config)}
 
 
-# ----------------------------------------------------------------------------------
-# Conversion of one value to a field's type.
-
-
-def _field_types(section_cls) -> dict[str, Any]:
-    return typing.get_type_hints(section_cls)
-
-
-def _parse_bool(key: str, value: Any) -> bool:
-    if isinstance(value, bool):
-        return value
-    text = str(value).strip().lower()
-    if text in ("true", "1", "yes", "on"):
-        return True
-    if text in ("false", "0", "no", "off"):
-        return False
-    raise ConfigError(f"{key}: expected a boolean (true/false), got {value!r}")
-
-
-def _convert(key: str, kind: Any, value: Any) -> Any:
-    origin = typing.get_origin(kind)
-    if origin in (types.UnionType, typing.Union):
-        args = [a for a in typing.get_args(kind) if a is not type(None)]
-        if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "")):
-            return None
-        return _convert(key, args[0], value)
-    if origin is tuple:
-        (item,) = {a for a in typing.get_args(kind) if a is not Ellipsis}
-        items = value if isinstance(value, list | tuple) else str(value).split(",")
-        return tuple(_convert(key, item, v.strip() if isinstance(v, str) else v) for v in items)
-    if kind is bool:
-        return _parse_bool(key, value)
-    if kind is int:
-        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        try:
-            return int(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}") from None
-    if kind is float:
-        if isinstance(value, bool):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
-    if kind is str:
-        if not isinstance(value, str | int | float) or isinstance(value, bool):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return str(value)
-    raise ConfigError(f"{key}: unsupported type {kind}")
-
-
-def _set(section_obj, section: str, key: str, value: Any):
-    fields = {f.name: f for f in dataclasses.fields(section_obj)}
-    full = f"{section}.{key}"
-    if key not in fields:
-        raise ConfigError(f"unknown key {full!r}; allowed keys in [{section}]: {', '.join(fields)}")
-    converted = _convert(full, _field_types(type(section_obj))[key], value)
-    choices = fields[key].metadata.get("choices")
-    if choices and converted not in choices:
-        raise ConfigError(f"{full}: {converted!r} is not allowed; allowed: {', '.join(choices)}")
-    return dataclasses.replace(section_obj, **{key: converted})
-
-
 def update(cfg: Config, section: str, key: str, value: Any) -> Config:
     """A new Config with `section.key` set to `value` (converted and checked)."""
     if section not in SECTIONS:
         raise ConfigError(f"unknown section {section!r}; allowed sections: {', '.join(SECTIONS)}")
-    new_section = _set(getattr(cfg, section), section, key, value)
+    new_section = set_field(getattr(cfg, section), section, key, value)
     return dataclasses.replace(cfg, **{section: new_section})
-
-
-def _positive(v) -> bool:
-    return v > 0
-
-
-def _at_least_1(v) -> bool:
-    return v >= 1
-
-
-def _non_negative(v) -> bool:
-    return v >= 0
-
-
-def _unit(v) -> bool:
-    return 0.0 <= v <= 1.0
-
-
-def _net_name(v: str) -> bool:
-    return v == "" or v.endswith((".net.xml", ".net.xml.gz"))
-
-
-def _osm_name(v: str) -> bool:
-    return v == "" or v.lower().endswith((".osm", ".osm.xml"))
-
-
-def _seeds(v) -> bool:
-    return all(s >= 0 for s in v)
-
-
-# Per-field rules: {"section.key": (predicate, what the value must be)}. Every field
-# with a range is here; fields not listed (strings with choices, booleans, the seed)
-# are checked by their type and choices alone. Floats must also be finite.
-RULES: dict[str, tuple[Any, str]] = {
-    "sim.net": (_net_name, 'a .net.xml or .net.xml.gz file, or "" for the scenario\'s own'),
-    "sim.osm": (_osm_name, 'a .osm or .osm.xml file, or "" (none)'),
-    "sim.seconds": (_positive, "> 0"),
-    "sim.equipped": (_non_negative, ">= 0 (0 = the scenario's own number)"),
-    "sim.hz": (_positive, "> 0"),
-    "sim.workers": (_at_least_1, ">= 1"),
-    "sim.logs": (bool, "a folder name (not empty)"),
-    "data.window": (_at_least_1, ">= 1"),
-    "data.slots": (_at_least_1, ">= 1"),
-    "data.comm_range": (_positive, "> 0"),
-    "data.stride": (_at_least_1, ">= 1"),
-    "data.train_seeds": (lambda v: bool(v) and _seeds(v), "a non-empty list of seeds >= 0"),
-    "data.val_seeds": (_seeds, "seeds >= 0"),
-    "data.test_seeds": (_seeds, "seeds >= 0"),
-    "data.cache": (bool, "a folder name (not empty)"),
-    "model.in_proj": (_at_least_1, ">= 1"),
-    "model.width": (_at_least_1, ">= 1"),
-    "model.heads": (_at_least_1, ">= 1"),
-    "model.layers": (_at_least_1, ">= 1"),
-    "model.pool_ratio": (lambda v: 0.0 < v <= 1.0, "in (0, 1]"),
-    "model.distance_scale": (_positive, "> 0"),
-    "train.steps": (_at_least_1, ">= 1"),
-    "train.batch": (_at_least_1, ">= 1"),
-    "train.lr": (_positive, "> 0"),
-    "train.warmup": (_non_negative, ">= 0"),
-    "train.weight_decay": (_non_negative, ">= 0"),
-    "train.clip_norm": (_non_negative, ">= 0 (0 = no clipping)"),
-    "train.microbatch": (_non_negative, ">= 0 (0 = the whole batch)"),
-    "train.gamma": (_positive, "> 0"),
-    "train.delta_p": (_non_negative, ">= 0"),
-    "train.delta_n": (_non_negative, ">= 0"),
-    "train.temperature": (_positive, "> 0"),
-    "train.covis_weight": (_non_negative, ">= 0"),
-    "train.eval_every": (_at_least_1, ">= 1"),
-    "train.checkpoint_every": (_at_least_1, ">= 1"),
-    "train.max_minutes": (_non_negative, ">= 0 (0 = no limit)"),
-    "train.out": (bool, "a folder name (not empty)"),
-    "sharing.budget": (_non_negative, ">= 0"),
-    "sharing.rounds": (_at_least_1, ">= 1"),
-    "sharing.lam": (_unit, "in [0, 1]"),
-    "sharing.k_max": (_at_least_1, ">= 1"),
-    "eval.tau": (lambda v: v is None or _unit(v), "in [0, 1], or none (chosen on val)"),
-    "eval.scale": (_positive, "> 0"),
-}
-
-
-def _cross_rules(cfg: Config) -> list[str]:
-    """Messages of every violated constraint between fields (empty: all good)."""
-    bad = []
-    if cfg.model.width % cfg.model.heads:
-        bad.append(
-            f"model.width ({cfg.model.width}) must be a multiple of model.heads ({cfg.model.heads})"
-        )
-    if cfg.sharing.budget > cfg.sharing.k_max:
-        bad.append(
-            f"sharing.budget: must be in 0..sharing.k_max ({cfg.sharing.k_max}), "
-            f"got {cfg.sharing.budget}"
-        )
-    if cfg.sharing.budget > cfg.data.slots:
-        bad.append(
-            f"sharing.budget ({cfg.sharing.budget}) must not exceed data.slots "
-            f"({cfg.data.slots}): a vehicle has at most data.slots nodes to send"
-        )
-    if cfg.sim.osm and cfg.sim.net:
-        bad.append("sim.osm and sim.net: give one network, not both")
-    if not cfg.sim.net and not cfg.sim.osm:
-        from acoid_jax.sim.scenarios import SCENARIOS
-
-        if cfg.sim.scenario not in SCENARIOS:
-            bad.append(
-                f"sim.scenario: unknown scenario {cfg.sim.scenario!r}; allowed: "
-                f"{', '.join(SCENARIOS)} (or set sim.net to a .net.xml file)"
-            )
-    return bad
-
-
-def check(cfg: Config) -> Config:
-    """Every range and cross-field rule (``RULES`` and ``_cross_rules``), in one place.
-
-    Raises ConfigError naming the first bad key, the value and what is allowed."""
-    for key, (ok, what) in RULES.items():
-        section, name = key.split(".")
-        value = getattr(getattr(cfg, section), name)
-        if not ok(value):
-            shown = list(value) if isinstance(value, tuple) else value
-            raise ConfigError(f"{key}: must be {what}, got {shown!r}")
-    for section in SECTIONS:  # any float field, ruled or not, must be finite
-        for f in dataclasses.fields(getattr(cfg, section)):
-            value = getattr(getattr(cfg, section), f.name)
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"{section}.{f.name}: must be a finite number, got {value!r}")
-    bad = _cross_rules(cfg)
-    if bad:
-        raise ConfigError(bad[0])
-    return cfg
 
 
 # ----------------------------------------------------------------------------------

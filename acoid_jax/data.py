@@ -1,10 +1,10 @@
 """From MCAP logs to padded datasets of vehicle pairs, split by simulation run.
 
-For every logged frame (every `stride`-th) and every pair of equipped vehicles within
-`comm_range` of each other that share at least one covisible object in the current
-frame, both vehicles' last T frames are slotted into static [T, O] grids
-(:func:`acoid_jax.graph.slot_window`). Splits are by simulation run (seed), never by
-frame of one run, so test windows share nothing with training windows.
+The pairs of each log come from :func:`acoid_jax.log_pairs.pairs_from_log` (every
+`stride`-th frame, every two equipped vehicles within `comm_range` that share a
+covisible object, both vehicles' last T frames slotted into static [T, O] grids); here
+they are stacked into :class:`PairData` per split. Splits are by simulation run (seed),
+never by frame of one run, so test windows share nothing with training windows.
 
 A dataset is cached as ``<cache>/<name>-<hash>/{train,val,test}.npz`` plus a
 ``manifest.json`` (source logs and their hashes, the data config, counts, overflow
@@ -17,7 +17,6 @@ unit tests of the learning machinery; it is never used for reported results.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import hashlib
 import json
@@ -30,6 +29,13 @@ import numpy as np
 
 from acoid_jax.config import Config, DataConfig
 from acoid_jax.graph import Detections, STGraph, slot_window, stack_graphs
+from acoid_jax.log_pairs import (  # noqa: F401 (the features: re-exported)
+    Counts,
+    feature_dim,
+    node_features,
+    num_classes,
+    pairs_from_log,
+)
 
 
 class DataError(Exception):
@@ -69,117 +75,6 @@ class PairData(NamedTuple):
             None if self.ego_pose is None else self.ego_pose[index],
             None if self.col_pose is None else self.col_pose[index],
         )
-
-
-# ----------------------------------------------------------------------------------
-# Features.
-
-
-def num_classes(meta: dict) -> int:
-    classes = meta.get("classes") or meta.get("class_names")
-    if classes:
-        return len(classes)
-    from acoid_jax.sim.sensor import CLASS_NAMES
-
-    return len(CLASS_NAMES)
-
-
-def feature_dim(kind: str, appearance_dim: int, n_classes: int) -> int:
-    return appearance_dim + (n_classes + 3 if kind == "appearance+class+size" else 0)
-
-
-def node_features(vf, kind: str, n_classes: int) -> np.ndarray:
-    """Model input per detection: appearance (+ class one-hot + log size).
-
-    Positions are deliberately absent: each vehicle's frame is its own, so raw
-    coordinates are not comparable across vehicles; geometry reaches the model through
-    the edge attributes only.
-    returns: [n, F] float32
-    """
-    parts = [np.asarray(vf.appearance, np.float32)]
-    if kind == "appearance+class+size":
-        onehot = np.eye(n_classes, dtype=np.float32)[np.asarray(vf.cls, np.int64)]
-        parts += [onehot, np.log1p(np.asarray(vf.size, np.float32))]
-    return np.concatenate(parts, axis=-1) if parts[0].size or len(parts) > 1 else parts[0]
-
-
-def _detections(vf, kind: str, n_classes: int) -> Detections:
-    feat = node_features(vf, kind, n_classes)
-    return Detections(np.asarray(vf.track_id), feat, np.asarray(vf.pos), np.asarray(vf.object_id))
-
-
-# ----------------------------------------------------------------------------------
-# One log -> pairs.
-
-
-@dataclasses.dataclass
-class Counts:
-    pairs: int = 0
-    windows: int = 0
-    objects: int = 0  # valid current-frame nodes, summed over windows
-    covisible: int = 0  # covisible current-frame nodes, summed over windows
-    dropped_tracks: int = 0
-    dropped_nodes: int = 0
-
-    def add(self, other: Counts) -> None:
-        for f in dataclasses.fields(self):
-            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
-
-
-def _covisible_count(a: np.ndarray, b: np.ndarray) -> int:
-    a = set(int(x) for x in a if x >= 0)
-    return len(a.intersection(int(x) for x in b if x >= 0))
-
-
-def pairs_from_log(
-    path: str | Path, cfg: DataConfig, run: int, *, poses: bool = False
-) -> tuple[list, Counts]:
-    """All pairs of one log, streaming its frames.
-
-    returns: (list of (ego STGraph, collab STGraph, run, step) NumPy tuples, counts);
-    with `poses`, each tuple also ends in both vehicles' ground-truth poses [4].
-    """
-    from acoid_jax.io import iter_frames, read_metadata
-
-    meta = read_metadata(path)
-    n_classes = num_classes(meta)
-    history: dict[str, collections.deque] = {}
-    out, counts = [], Counts()
-    for frame in iter_frames(path):
-        for vid, vf in frame.vehicles.items():
-            dq = history.setdefault(vid, collections.deque(maxlen=cfg.window))
-            dq.append(_detections(vf, cfg.features, n_classes))
-        for vid in list(history):
-            if vid not in frame.vehicles:
-                del history[vid]  # a vehicle that left: its track history is gone
-        if frame.step % cfg.stride:
-            continue
-        vids = sorted(frame.vehicles)
-        for i, a in enumerate(vids):
-            for b in vids[i + 1 :]:
-                va, vb = frame.vehicles[a], frame.vehicles[b]
-                if np.hypot(*(va.pose[:2] - vb.pose[:2])) > cfg.comm_range:
-                    continue
-                if _covisible_count(va.object_id, vb.object_id) == 0:
-                    continue
-                sa = slot_window(list(history[a]), cfg.window, cfg.slots)
-                sb = slot_window(list(history[b]), cfg.window, cfg.slots)
-                cov = _covisible_count(sa.graph.obj[-1][sa.graph.mask[-1]], sb.graph.obj[-1])
-                if cov == 0:  # every covisible object was an overflow drop
-                    continue
-                item = (sa.graph, sb.graph, run, frame.step)
-                out.append((*item, va.pose, vb.pose) if poses else item)
-                c = Counts(
-                    1,
-                    2,
-                    0,
-                    2 * cov,
-                    sa.dropped_tracks + sb.dropped_tracks,
-                    sa.dropped_nodes + sb.dropped_nodes,
-                )
-                c.objects = int(sa.graph.mask[-1].sum() + sb.graph.mask[-1].sum())
-                counts.add(c)
-    return out, counts
 
 
 def stack_pairs(items: Sequence[tuple]) -> PairData:

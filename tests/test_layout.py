@@ -24,7 +24,8 @@ SOFT_LIMIT = 400  # lines; STYLE.md: modules of one concept, roughly 100-400 lin
 CEILING = 565  # the largest module outside sim/ when this test was written; only lower it
 
 # The layers of docs/architecture.md. Core: pure JAX over one example; it may import the
-# core and `config` (frozen dataclasses, no I/O). Commands: imported by no module.
+# core and `config` (frozen dataclasses, no I/O; their checks in `config_rules`, which
+# imports nothing of the package at import time). Commands: imported by no module.
 CORE = {
     f"{ROOT}.{m}"
     for m in ("graph nn model losses optim sharing matching metrics pose fusion sweep".split())
@@ -148,8 +149,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_graph_sees_known_edges():
     """The parser finds the imports it is meant to (a guard against a vacuous pass)."""
     g = import_graph(deferred=False)
-    assert "acoid_jax.sweep" in g["acoid_jax.evaluate"]
+    assert "acoid_jax.sweep" in g["acoid_jax.coid_eval"]
     assert "acoid_jax.sweep_inputs" in g["acoid_jax.evaluate"]
+    assert "acoid_jax.config_rules" in g["acoid_jax.config"]
     assert "acoid_jax.evaluate" in g["acoid_jax._sweep_cli"]
     assert "acoid_jax._sweep_cli" not in g["acoid_jax.sweep"]  # only in its script block
     full = import_graph(deferred=True)

@@ -1,0 +1,256 @@
+"""The CoID metrics of an evaluation at one operating point (budget per round × rounds).
+
+* `report(cfg, params, splits)` -> a JSON-able dict: per-policy metrics on the evaluated
+  split, the τ used (chosen on the validation split unless configured), diagnostics, the
+  learning-free references scored by the same protocol, and a Markdown `table`;
+* `report_from_pairs(cfg, pairs)`: the same from embeddings already computed;
+* `choose_tau`, `evaluate_pairs`: the two jitted steps under them (`sweep.py`'s programs,
+  cached per option set so every call with the same shapes reuses one compilation);
+* `match_options`, `round_budgets`: the matcher options and the per-round budgets of an
+  operating point, as every command spells them.
+
+`evaluate --pose` adds the pose metrics of `acoid_jax.pose_eval`; the tables are
+`acoid_jax.report_tables`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acoid_jax import config as config_lib
+from acoid_jax import data as data_lib
+from acoid_jax import diagnostics
+from acoid_jax.embedding import embed_split
+from acoid_jax.matching import ThresholdChoice
+from acoid_jax.metrics import DIRECTIONS
+from acoid_jax.report_tables import comparison_table, table
+from acoid_jax.sharing import LAMBDA, POLICIES, PairEmbeddings, budgets_from_list
+from acoid_jax.sweep import make_sweep_fn, validation_threshold
+from acoid_jax.sweep_inputs import parse_budgets
+
+FIELDS = ("precision", "recall", "f1", "bis", "covis_precision", "covis_recall", "sent_per_pair")
+DEFAULT_TAU = 0.1  # --embeddings without validation data and without --tau
+
+
+def match_options(matcher: str, scale: float = 1.0, dustbin: float = 1.0) -> dict:
+    """Keyword options of `matching.correspondence_probs` for a matcher name."""
+    kw: dict[str, Any] = dict(method=matcher, scale=float(scale))
+    if matcher == "sinkhorn":
+        kw["dustbin"] = float(dustbin)
+    return kw
+
+
+def round_budgets(spec: str | int, rounds: int, k_max: int) -> np.ndarray:
+    """`[R]` int32 budgets from 'k' (every round) or a per-round list 'k1,k2,...'."""
+    ks = parse_budgets(str(spec))
+    if len(ks) == 1:
+        ks = ks * rounds
+    if len(ks) != rounds:
+        raise ValueError(f"--budget lists {len(ks)} rounds but --rounds is {rounds}")
+    return budgets_from_list(ks, k_max)
+
+
+def json_number(x) -> float | None:
+    """A float for JSON; None for NaN (BIS where no pair defines it)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@functools.lru_cache(maxsize=32)
+def _sweep_program(rounds: int, policy: str, k_max, lam: float, match_items: tuple):
+    return make_sweep_fn(rounds, policy, k_max=k_max, lam=lam, **dict(match_items))
+
+
+@functools.lru_cache(maxsize=16)
+def _threshold_program(policy: str, k_max, lam: float, match_items: tuple):
+    kw = dict(match_items)
+    return jax.jit(
+        lambda pairs, budgets, key: validation_threshold(
+            pairs, budgets, policy, key, k_max=k_max, lam=lam, **kw
+        )
+    )
+
+
+def choose_tau(
+    val_pairs: PairEmbeddings,
+    budgets,
+    policy: str,
+    *,
+    seed: int = 0,
+    k_max: int | None = None,
+    lam: float = LAMBDA,
+    **match_kw,
+) -> ThresholdChoice:
+    """`sweep.validation_threshold` jitted (cached per option set): the τ with the best
+    pooled F1 on `val_pairs` after the rounds of `budgets [R]`; the random policies' key
+    is `key(seed + 1)` (the evaluation itself uses `key(seed)`)."""
+    fn = _threshold_program(policy, k_max, float(lam), tuple(sorted(match_kw.items())))
+    return fn(val_pairs, jnp.asarray(budgets, jnp.int32), jax.random.key(seed + 1))
+
+
+def evaluate_pairs(
+    pairs: PairEmbeddings,
+    budgets,
+    policies: Sequence[str],
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int | None = None,
+    lam: float = LAMBDA,
+    **match_kw,
+) -> dict[str, dict]:
+    """{policy: metrics} after the last of R = len(budgets) rounds.
+
+    Per policy: {direction: {precision, recall, f1, bis, covis_precision, covis_recall,
+    sent_per_pair}} for DIRECTIONS, "bytes_per_pair", and "f1_by_rounds" {direction:
+    [F1 after 1..R rounds]}. NaN (undefined BIS) is None.
+    """
+    b = jnp.asarray(budgets, jnp.int32)
+    out = {}
+    for pol in policies:
+        fn = _sweep_program(
+            int(b.shape[0]), pol, k_max, float(lam), tuple(sorted(match_kw.items()))
+        )
+        res = fn(pairs, b[None], jax.random.key(seed), jnp.float32(tau))
+        m = jax.tree.map(lambda x: np.asarray(x)[0], res.metrics)  # [R, 3]
+        entry: dict[str, Any] = {
+            d: {f: json_number(getattr(m, f)[-1, i]) for f in FIELDS}
+            for i, d in enumerate(DIRECTIONS)
+        }
+        entry["bytes_per_pair"] = json_number(m.bytes_per_pair[-1])
+        entry["f1_by_rounds"] = {
+            d: [json_number(v) for v in m.f1[:, i]] for i, d in enumerate(DIRECTIONS)
+        }
+        out[pol] = entry
+    return out
+
+
+def report_from_pairs(
+    cfg: config_lib.Config,
+    pairs: PairEmbeddings,
+    *,
+    val_pairs: PairEmbeddings | None = None,
+    val_name: str = "val",
+    split: str | None = None,
+    budgets=None,
+    policies: Sequence[str] = POLICIES,
+    seed: int = 0,
+    scale: float | None = None,
+    dustbin: float = 1.0,
+) -> dict:
+    """The report of `report` from embeddings already computed (see there)."""
+    k_max = cfg.sharing.k_max
+    if budgets is None:
+        budgets = [cfg.sharing.budget] * cfg.sharing.rounds
+    b = budgets_from_list(list(np.asarray(budgets).tolist()), k_max)
+    kw = match_options(cfg.eval.matcher, cfg.eval.scale if scale is None else scale, dustbin)
+    tau_f1 = None
+    if cfg.eval.tau is not None:
+        tau, source = float(cfg.eval.tau), "config"
+    elif val_pairs is not None:
+        ch = choose_tau(
+            val_pairs, b, cfg.sharing.policy, seed=seed, k_max=k_max, lam=cfg.sharing.lam, **kw
+        )
+        tau, source, tau_f1 = float(ch.tau), val_name, float(ch.f1)
+    else:
+        tau, source = DEFAULT_TAU, "default"
+    metrics = evaluate_pairs(
+        pairs, b, policies, tau, seed=seed, k_max=k_max, lam=cfg.sharing.lam, **kw
+    )
+    doc = {
+        "split": split or cfg.eval.split,
+        "pairs": int(pairs.ego.m.shape[0]),
+        "budgets": b.tolist(),
+        "rounds": int(b.shape[0]),
+        "matcher": cfg.eval.matcher,
+        "tau": tau,
+        "tau_source": source,
+        "tau_f1": tau_f1,
+        "tau_policy": cfg.sharing.policy,
+        "seed": seed,
+        "policies": metrics,
+        "config": config_lib.to_dict(cfg),
+    }
+    doc["table"] = table(doc)
+    return doc
+
+
+def report(
+    cfg: config_lib.Config,
+    params,
+    splits: Mapping[str, data_lib.PairData],
+    *,
+    budgets=None,
+    policies: Sequence[str] = POLICIES,
+    seed: int = 0,
+    batch: int = 64,
+    scale: float | None = None,
+    dustbin: float = 1.0,
+    references: bool = True,
+) -> dict:
+    """CoID metrics of a trained model on `splits[cfg.eval.split]` (default "test").
+
+    τ: `cfg.eval.tau`, or (None) the best pooled F1 on the "val" split (the "train" split
+    when there is no val split) at the same operating point with `cfg.sharing.policy`;
+    that one τ is used for every policy (the matcher is fixed; only the sharing policy
+    varies). Operating point: `cfg.sharing.budget` nodes × `cfg.sharing.rounds` rounds, or
+    a per-round `budgets` list. Matcher `cfg.eval.matcher`.
+
+    Returns a JSON-able dict: split, pairs, budgets, rounds, matcher, tau, tau_source
+    ("val", "train" or "config"), tau_f1, tau_policy, seed, policies {policy: {col_to_ego,
+    ego_to_col, both: {precision, recall, f1, bis, covis_precision, covis_recall,
+    sent_per_pair}, bytes_per_pair, f1_by_rounds}}, config, "diagnostics" {node_acc,
+    retrieval_auc}, and "table" (Markdown). With `references` (default) also "references"
+    {kind: {tau, tau_source, tau_f1, policies, diagnostics}} for the learning-free
+    references of `acoid_jax.diagnostics` (raw appearance, its temporal mean), scored by
+    the same protocol with their own τ, and "comparison" (Markdown, also appended to the
+    table) ending in a verdict line.
+    """
+    split = cfg.eval.split
+    if split not in splits:
+        raise ValueError(f"evaluation split {split!r} not given (have: {', '.join(splits)})")
+    val_pairs, val_name = None, "val"
+    if cfg.eval.tau is None:
+        val_name = next((s for s in ("val", "train") if s in splits and splits[s].size), None)
+        if val_name is None:
+            raise ValueError("no val (or train) split to choose tau on; set eval.tau")
+        val_pairs = embed_split(params, cfg.model, splits[val_name], batch)
+    if val_pairs is not None and val_name == split:
+        pairs = val_pairs  # evaluating on the split τ was chosen on (in-sample)
+    else:
+        pairs = embed_split(params, cfg.model, splits[split], batch)
+    kw = dict(budgets=budgets, seed=seed, scale=scale, dustbin=dustbin)
+    doc = report_from_pairs(
+        cfg, pairs, val_pairs=val_pairs, val_name=val_name, policies=policies, **kw
+    )
+    doc["diagnostics"] = diagnostics.diagnose(pairs)
+    if references:
+        doc["references"] = {
+            kind: reference_report(cfg, splits, kind, split, val_name, **kw)
+            for kind in diagnostics.REFERENCES
+        }
+        doc["comparison"] = comparison_table(doc)
+        doc["table"] += "\n\n" + doc["comparison"]
+    return doc
+
+
+def reference_report(cfg, splits, kind: str, split: str, val_name: str | None, **kw) -> dict:
+    """A learning-free reference (`diagnostics.REFERENCES`) scored like the model: τ on
+    `val_name` (unless cfg.eval.tau), the policy cfg.sharing.policy, diagnostics on `split`."""
+    feats = cfg.data.features
+    pairs = diagnostics.reference_embeddings(splits[split], kind, feats)
+    val = None
+    if cfg.eval.tau is None and val_name is not None:
+        val = diagnostics.reference_embeddings(splits[val_name], kind, feats)
+    r = report_from_pairs(
+        cfg, pairs, val_pairs=val, val_name=val_name or "val", policies=[cfg.sharing.policy], **kw
+    )
+    keep = ("tau", "tau_source", "tau_f1", "policies")
+    return {k: r[k] for k in keep} | {"diagnostics": diagnostics.diagnose(pairs)}

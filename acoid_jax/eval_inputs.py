@@ -1,0 +1,102 @@
+"""What an evaluation reads: a trained checkpoint and the splits of a built dataset.
+
+* `load_checkpoint(path)` -> (params, config, meta) of a checkpoint file or a training
+  run folder, the config of checkpoints written before an option existed migrated to
+  what that model was trained with;
+* `load_splits(folder, names)` -> the named splits of a dataset folder;
+* `load_eval_splits(data, names, meta)` -> the same, checked against a checkpoint
+  (feature size, no empty split).
+
+Used by `python -m acoid_jax.evaluate` and `python -m acoid_jax.sweep`, and by the
+experiments; every problem is one line for the user (CheckpointError, DataError or
+UserError).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acoid_jax import checkpoint as ckpt_lib
+from acoid_jax import config as config_lib
+from acoid_jax import data as data_lib
+from acoid_jax import model
+from acoid_jax.cli import UserError
+
+CHECKPOINT_NAME = "checkpoint.npz"  # inside a training run folder
+
+
+def load_checkpoint(path) -> tuple[Any, config_lib.Config, dict]:
+    """(params, config, meta) from a checkpoint file or a training run folder.
+
+    Only the "params" tree is read (an "opt_state" beside it is ignored). The model
+    config and the feature size come from the checkpoint's metadata. Raises
+    `checkpoint.CheckpointError` with a message naming the file.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    arrays, meta = ckpt_lib.read(path)
+    try:
+        cfg = config_lib.from_dict(meta["config"])
+        feat_dim = int(meta["feat_dim"])
+        if "distance_scale" not in meta["config"].get("model", {}):
+            # Written before the option existed: that model saw distances in metres.
+            cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, distance_scale=1.0))
+        if "last_activation" not in meta["config"].get("model", {}):
+            # Written before the option existed: every layer had the activation.
+            cfg = dataclasses.replace(
+                cfg, model=dataclasses.replace(cfg.model, last_activation=True)
+            )
+    except (KeyError, TypeError, ValueError) as err:
+        raise ckpt_lib.CheckpointError(
+            f"checkpoint {path} has unusable metadata (config/feat_dim): {err}"
+        ) from None
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), cfg.model, feat_dim))
+    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    params = ckpt_lib.unflatten(template, arrays, "params", str(path))
+    return jax.tree.map(jnp.asarray, params), cfg, meta
+
+
+def load_splits(folder, names: Sequence[str]) -> tuple[dict[str, data_lib.PairData], dict]:
+    """({name: PairData}, manifest) of a built dataset folder; DataError when missing."""
+    folder = Path(folder)
+    manifest = data_lib.read_manifest(folder)
+    files = manifest.get("splits", {})
+    out = {}
+    for name in dict.fromkeys(names):
+        if name not in files:
+            raise data_lib.DataError(
+                f"dataset {folder} has no {name!r} split (it has: {', '.join(files) or 'none'})"
+            )
+        out[name] = data_lib.load_split(folder / files[name])
+    return out, manifest
+
+
+def load_eval_splits(
+    data, names: Sequence[str], meta: Mapping, checkpoint: str = "the checkpoint"
+) -> tuple[dict[str, data_lib.PairData], dict]:
+    """({name: PairData}, manifest) of dataset folder `data`, checked against a checkpoint's
+    `meta`: the same node feature size F, no empty split. Every problem is a user error
+    (DataError or UserError: one line, exit 2)."""
+    splits, manifest = load_splits(data, names)
+    feat = int(meta["feat_dim"])
+    for name, d in splits.items():
+        if d.ego.feat.shape[-1] != feat:
+            raise UserError(
+                f"feature size mismatch: checkpoint {checkpoint} was trained on F={feat} "
+                f"node features, dataset {data} ({name}) has F={d.ego.feat.shape[-1]} "
+                "(built with other data.features?)"
+            )
+        if d.size == 0:
+            raise UserError(f"dataset {data}: the {name!r} split has no pairs")
+    if meta.get("manifest_hash") and meta["manifest_hash"] != data_lib.manifest_hash(manifest):
+        print("note: this dataset is not the one the checkpoint was trained on", file=sys.stderr)
+    return splits, manifest
