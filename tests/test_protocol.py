@@ -1,14 +1,16 @@
 """The baselines' bandwidth protocol: random query nodes, one metrics code path."""
 
 import types
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acoid_jax import data, graph, sharing
+from acoid_jax import data, graph, metrics, sharing
 from acoid_jax.baselines import protocol
+from acoid_jax.matching import choose_threshold
 
 
 def _oracle_probs(params, pair, received, cfg, *, key=None):
@@ -18,6 +20,27 @@ def _oracle_probs(params, pair, received, cfg, *, key=None):
 
 
 ORACLE = types.SimpleNamespace(probs=_oracle_probs)
+
+
+class _SimCfg(NamedTuple):
+    noise: float = 0.5  # scale of the key-drawn logit noise
+
+
+def _similarity_probs(params, pair, received, cfg, *, key=None):
+    """Softmax over valid ego rows of scaled feature similarity plus key-drawn noise: a
+    matcher whose probabilities are not 0/1 and that reads params, cfg and key."""
+    key = jax.random.key(0) if key is None else key
+    e, c = pair.ego, pair.collab
+    logits = params["scale"] * (e.feat[-1] @ c.feat[-1].T)
+    logits = logits + cfg.noise * jax.random.normal(key, logits.shape)
+    logits = jnp.where(e.mask[-1][:, None], logits, jnp.finfo(logits.dtype).min)
+    y = jax.nn.softmax(logits, axis=0)
+    return jnp.where(e.mask[-1][:, None] & received[None, :], y, 0.0)
+
+
+def _similarity():
+    """A fresh module object: a fresh entry of the protocol's program cache."""
+    return types.SimpleNamespace(probs=_similarity_probs)
 
 
 @pytest.fixture(scope="module")
@@ -65,3 +88,76 @@ def test_choose_tau_in_unit_interval(pairs):
     tau = protocol.choose_tau(ORACLE, None, None, pairs, np.array([3, 3]), k_max=6, batch=5)
     assert 0.0 <= tau <= 1.0
     jax.block_until_ready(jnp.zeros(()))
+
+
+def _assert_same(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_traced_arguments_give_the_results_of_baked_in_constants(pairs):
+    """The cached program takes params, budgets and τ as arguments; the protocol used to
+    build a jit per call with them as constants. Same seeds -> bitwise the same results,
+    also at a τ equal to a probability (`>=` at the boundary)."""
+    mod, cfg, params, k_max = _similarity(), _SimCfg(), {"scale": jnp.float32(0.7)}, 6
+    n = pairs.ego.mask.shape[0]
+    keys = jax.random.split(jax.random.key(0), n)  # evaluate's default seed 0, one per pair
+    budgets = np.array([2, 1, 2])
+
+    def baked(per_pair):  # the former protocol: a new jit closing over every constant
+        return jax.jit(jax.vmap(per_pair))
+
+    cand = baked(lambda p, k: protocol._candidates(mod, params, cfg, p, budgets, k, k_max))
+    prob, _, _ = cand(pairs, keys)
+    pos = np.sort(np.asarray(prob)[np.asarray(prob) > 0])
+    edge = float(pos[len(pos) // 2])  # exactly a last-round probability
+    above = float(np.nextafter(np.float32(edge), np.float32(1)))
+    preds = []
+    for tau in (edge, above, 0.25):
+        ref = baked(
+            lambda p, k, t=tau: protocol.pair_counts(mod, params, cfg, p, budgets, k, t, k_max)
+        )
+        want = ref(pairs, keys)
+        met, got = protocol.evaluate(mod, params, cfg, pairs, budgets, tau, k_max=k_max, batch=n)
+        _assert_same(got, want)
+        _assert_same(met, metrics.summarize(want))
+        preds.append(int(np.asarray(got.pred)[:, -1].sum()))
+    assert preds[0] > preds[1]  # the boundary is exercised: prob == τ is a prediction
+
+    held = jax.vmap(
+        lambda p, k: sharing.share(
+            protocol._stub_embeddings(p), jnp.asarray(budgets), policy="random", key=k, k_max=k_max
+        )
+    )(pairs, jax.random.split(jax.random.key(5), n))
+    ref = baked(lambda p, k, r: protocol.counts_given_sent(mod, params, cfg, p, r, k, edge))
+    met, got = protocol.evaluate(mod, params, cfg, pairs, budgets, edge, batch=n, sent=held)
+    _assert_same(got, ref(pairs, keys, held))
+
+    vkeys = jax.random.split(jax.random.key(1), n)  # choose_tau's default seed 1
+    p, c, g = cand(pairs, vkeys)
+    want = float(choose_threshold(p, c, int(g.sum())).tau)
+    assert protocol.choose_tau(mod, params, cfg, pairs, budgets, k_max=k_max, batch=n) == want
+
+
+def test_one_program_for_budgets_tau_and_params_of_one_shape(pairs):
+    mod, cfg = _similarity(), _SimCfg()
+    before = protocol.n_traces()
+    f1 = set()
+    for scale in (0.7, 1.3):
+        for b in ([1, 1, 1], [2, 3, 1], [4, 4, 4]):
+            for tau in (0.2, 0.6):
+                met, _ = protocol.evaluate(
+                    mod, {"scale": jnp.float32(scale)}, cfg, pairs, np.array(b), tau, k_max=6
+                )
+                f1.add(round(float(met.f1[-1, 0]), 6))
+    assert protocol.n_traces() - before == 1  # 2 params x 3 budgets x 2 τ: one program
+    assert len(f1) > 3  # and the arguments do change the results
+    protocol.evaluate(mod, {"scale": jnp.float32(1.0)}, cfg, pairs, np.array([2, 2]), 0.5, k_max=6)
+    assert protocol.n_traces() - before == 2  # a new number of rounds is a new shape
+    protocol.evaluate(
+        mod, {"scale": jnp.float32(1.0)}, _SimCfg(0.1), pairs, np.array([2]), 0.5, k_max=6
+    )
+    assert protocol.n_traces() - before == 3  # a new (static) module config: its own program
+    for b in ([1, 2], [3, 3]):
+        protocol.choose_tau(mod, {"scale": jnp.float32(1.0)}, cfg, pairs, np.array(b), k_max=6)
+    assert protocol.n_traces() - before == 4  # choose_tau: one program for both budgets

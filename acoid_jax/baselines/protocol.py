@@ -5,10 +5,17 @@ As in the paper, the baselines receive *randomly selected* query nodes: the exch
 senders, same sets after every round), and each receiver matches the nodes it holds
 with the baseline's own correspondence distribution (`module.probs`). Counts and
 metrics are those of `acoid_jax.metrics`, so every method is scored by one code path.
+
+`choose_tau` and `evaluate` run one compiled, vmapped program per (module, module config,
+k_max, kind), cached here: params, budgets, τ, keys and pairs are its arguments, so a
+sweep over budgets of one length, over τ or over trained params compiles once (a new
+number of rounds, pair shape or batch size is a new shape and traces once more).
+`n_traces()` counts the traces (tests).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -36,6 +43,8 @@ def _match(y: jax.Array, received: jax.Array, tau) -> Match:
     """Best own node per received node from probabilities `y [O_recv_own, O_sent]`."""
     best = jnp.argmax(y, axis=0).astype(jnp.int32)
     prob = jnp.max(y, axis=0)
+    # τ in prob's dtype, as a Python float constant was converted: a traced τ keeps `>=`
+    tau = jnp.asarray(tau, prob.dtype)
     return Match(best, prob, received & (prob >= tau) & (prob > 0))
 
 
@@ -82,6 +91,63 @@ def _candidates(module, params, cfg, pair: Pair, budgets, key, k_max: int):
     return jnp.stack(probs), jnp.stack(correct), n_gt
 
 
+_TRACES = [0]
+_PROGRAMS: dict = {}
+
+
+def _static_key(x):
+    """`x` where hashable (frozen configs: equal configs share a program), else its id;
+    the cache holds such an object, so its id cannot be reused while the entry lives."""
+    try:
+        hash(x)
+    except TypeError:
+        return ("id", id(x))
+    return x
+
+
+def _program(kind: str, module, cfg, k_max: int) -> Callable:
+    """The jitted, vmapped program `fn(params, pairs [P], keys [P], x, tau)` of one kind:
+
+    * "candidates": x = budgets [R] -> `_candidates` per pair (τ unused);
+    * "random": x = budgets [R] -> `pair_counts` per pair;
+    * "given": x = ShareResult [P, R, ...] -> `counts_given_sent` per pair.
+
+    module and cfg are closed over (cfg is static: shapes and Python branches of
+    `module.probs` read it); everything that changes within a sweep is an argument."""
+    key = (kind, _static_key(module), _static_key(cfg), k_max)
+    if key not in _PROGRAMS:
+        if kind == "candidates":
+
+            def one(params, pair, k, budgets, tau):
+                return _candidates(module, params, cfg, pair, budgets, k, k_max)
+
+        elif kind == "random":
+
+            def one(params, pair, k, budgets, tau):
+                return pair_counts(module, params, cfg, pair, budgets, k, tau, k_max)
+
+        elif kind == "given":
+
+            def one(params, pair, k, res, tau):
+                return counts_given_sent(module, params, cfg, pair, res, k, tau)
+
+        else:
+            raise ValueError(f"unknown program kind {kind!r}")
+        x_axis = 0 if kind == "given" else None
+
+        def run(params, pairs, keys, x, tau):
+            _TRACES[0] += 1  # Python side effect: once per trace, not per call
+            return jax.vmap(one, in_axes=(None, 0, 0, x_axis, None))(params, pairs, keys, x, tau)
+
+        _PROGRAMS[key] = (jax.jit(run), module, cfg)  # module, cfg: pinned for their ids
+    return _PROGRAMS[key][0]
+
+
+def n_traces() -> int:
+    """How often a protocol program was traced, all programs together (tests)."""
+    return _TRACES[0]
+
+
 def _chunks(pairs: Pair, n: int, batch: int):
     for start in range(0, n, batch):
         idx = np.minimum(np.arange(start, start + batch), n - 1)
@@ -89,17 +155,24 @@ def _chunks(pairs: Pair, n: int, batch: int):
         yield jax.tree_util.tree_map(lambda a, i=idx: a[i], pairs), weight
 
 
+def _tau(tau) -> jax.Array:
+    """τ as a traced scalar of JAX's default float (float32 unless x64), as a Python float
+    constant was; `_match` casts it to the probabilities' dtype."""
+    return jnp.asarray(tau, float)
+
+
 def choose_tau(
     module, params, cfg, pairs: Pair, budgets, *, seed: int = 1, k_max: int = 32, batch: int = 64
 ) -> float:
     """τ with the best F1 on validation pairs (a batched Pair [P, ...])."""
-    fn = jax.jit(jax.vmap(lambda p, k: _candidates(module, params, cfg, p, budgets, k, k_max)))
+    fn = _program("candidates", module, cfg, k_max)
+    b = jnp.asarray(budgets, jnp.int32)
     n = int(pairs.ego.mask.shape[0])
     keys = jax.random.split(jax.random.key(seed), n)
     probs, correct, n_gt = [], [], 0
     for (chunk, weight), start in zip(_chunks(pairs, n, batch), range(0, n, batch), strict=True):
         k = keys[np.minimum(np.arange(start, start + batch), n - 1)]
-        p, c, g = fn(chunk, k)
+        p, c, g = fn(params, chunk, k, b, _tau(0.0))
         w = jnp.asarray(weight)
         probs.append(jnp.where(w[:, None, None], p, 0.0))
         correct.append(c & w[:, None, None])
@@ -124,18 +197,18 @@ def evaluate(
     """Dataset metrics `[R, 3]` after every round, threshold τ: random query nodes, or
     the held sets `sent` (a ShareResult with a leading pair axis) when given."""
     if sent is None:
-        fn = jax.jit(
-            jax.vmap(lambda p, k, _: pair_counts(module, params, cfg, p, budgets, k, tau, k_max))
-        )
+        fn, x = _program("random", module, cfg, k_max), jnp.asarray(budgets, jnp.int32)
     else:
-        fn = jax.jit(jax.vmap(lambda p, k, r: counts_given_sent(module, params, cfg, p, r, k, tau)))
+        fn = _program("given", module, cfg, k_max)
+    t = _tau(tau)
     n = int(pairs.ego.mask.shape[0])
     keys = jax.random.split(jax.random.key(seed), n)
     parts = []
     for (chunk, weight), start in zip(_chunks(pairs, n, batch), range(0, n, batch), strict=True):
         idx = np.minimum(np.arange(start, start + batch), n - 1)
-        held = None if sent is None else jax.tree_util.tree_map(lambda a, i=idx: a[i], sent)
-        counts = fn(chunk, keys[idx], held)
+        if sent is not None:
+            x = jax.tree_util.tree_map(lambda a, i=idx: a[i], sent)
+        counts = fn(params, chunk, keys[idx], x, t)
         keep = int(weight.sum())
         parts.append(jax.tree_util.tree_map(lambda a, m=keep: a[:m], counts))
     counts = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
