@@ -14,7 +14,6 @@ UserError).
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -27,7 +26,7 @@ import numpy as np
 from acoid_jax import checkpoint as ckpt_lib
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
-from acoid_jax import model
+from acoid_jax import migrate, model
 from acoid_jax.cli import UserError
 
 CHECKPOINT_NAME = "checkpoint.npz"  # inside a training run folder
@@ -45,16 +44,8 @@ def load_checkpoint(path) -> tuple[Any, config_lib.Config, dict]:
         path = path / CHECKPOINT_NAME
     arrays, meta = ckpt_lib.read(path)
     try:
-        cfg = config_lib.from_dict(meta["config"])
+        cfg = migrate.config(meta["config"])  # as `train --resume` reads it
         feat_dim = int(meta["feat_dim"])
-        if "distance_scale" not in meta["config"].get("model", {}):
-            # Written before the option existed: that model saw distances in metres.
-            cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, distance_scale=1.0))
-        if "last_activation" not in meta["config"].get("model", {}):
-            # Written before the option existed: every layer had the activation.
-            cfg = dataclasses.replace(
-                cfg, model=dataclasses.replace(cfg.model, last_activation=True)
-            )
     except (KeyError, TypeError, ValueError) as err:
         raise ckpt_lib.CheckpointError(
             f"checkpoint {path} has unusable metadata (config/feat_dim): {err}"

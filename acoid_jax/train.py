@@ -12,11 +12,9 @@ The step is traced once: a retrace after the first step is an error.
 
 from __future__ import annotations
 
+import functools
 import json
-import math
-import os
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -24,16 +22,16 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from acoid_jax import checkpoint, cli, losses, model, optim, progress
+from acoid_jax import checkpoint, cli, losses, migrate, model, optim
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax import graph as graph_lib
+from acoid_jax import stepper as stepper_lib
 
-CHECKPOINT = "checkpoint.npz"
+CHECKPOINT = stepper_lib.CHECKPOINT
 
 
 class StepOut(NamedTuple):
@@ -76,46 +74,33 @@ def pair_objective(params, pair: graph_lib.Pair, mcfg, tcfg) -> StepOut:
     return StepOut(loss, hits, count)
 
 
-def batch_objective(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[jax.Array, StepOut]:
+class Counts(NamedTuple):
+    hits: jax.Array  # [] collaborator covisible nodes matched right (argmax), batch sum
+    count: jax.Array  # [] collaborator covisible nodes, batch sum
+
+
+def batch_objective(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[jax.Array, Counts]:
     """Mean loss over a batch [B, ...] (the gradient target) and summed counts."""
     out = jax.vmap(pair_objective, in_axes=(None, 0, None, None))(params, pairs, mcfg, tcfg)
-    summed = StepOut(jnp.mean(out.loss), jnp.sum(out.hits), jnp.sum(out.count))
-    return summed.loss, summed
+    return jnp.mean(out.loss), Counts(jnp.sum(out.hits), jnp.sum(out.count))
 
 
-def chunks(n: int, batch: int) -> int:
-    """How many micro-batches a batch of `batch` pairs is split into (1 = none)."""
-    return batch // n if 0 < n < batch and batch % n == 0 else 1
+def objective(mcfg, tcfg) -> stepper_lib.Objective:
+    """Ours as a `stepper` objective (it draws nothing: the key is ignored)."""
+    return lambda params, pairs, key=None: batch_objective(params, pairs, mcfg, tcfg)
 
 
 def batch_gradient(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[Any, StepOut]:
-    """Gradient of the mean batch loss and the summed counts, over micro-batches.
-
-    pairs: Pair of [B, ...] arrays. With `tcfg.microbatch` = n dividing B (n < B), the
-    batch is cut into B/n strided chunks (chunk c = pairs c, c + B/n, ...: on a sharded
-    batch axis every chunk keeps pairs on every device) whose gradients a `lax.scan`
-    sums: the same mean gradient, with one chunk's activations alive at a time.
-    """
-    grad_fn = jax.value_and_grad(batch_objective, has_aux=True)
-    b = jax.tree_util.tree_leaves(pairs)[0].shape[0]
-    c = chunks(tcfg.microbatch, b)
-    if c == 1:
-        (_, out), grads = grad_fn(params, pairs, mcfg, tcfg)
-        return grads, out
-    split = jax.tree_util.tree_map(
-        lambda a: a.reshape(b // c, c, *a.shape[1:]).swapaxes(0, 1), pairs
+    """Gradient of the mean batch loss and the summed counts, in micro-batches of
+    `tcfg.microbatch` (`stepper.batch_gradient`)."""
+    grads, loss, counts = stepper_lib.batch_gradient(
+        objective(mcfg, tcfg), params, pairs, None, tcfg.microbatch
     )
+    return grads, StepOut(loss, *counts)
 
-    def body(acc, chunk):
-        (_, out), g = grad_fn(params, chunk, mcfg, tcfg)
-        return jax.tree_util.tree_map(jnp.add, acc, (g, out)), None
 
-    first = jax.tree_util.tree_map(lambda a: a[0], split)
-    (_, out0), g0 = jax.eval_shape(lambda p, ch: grad_fn(p, ch, mcfg, tcfg), params, first)
-    init = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), (g0, out0))
-    (grads, out), _ = jax.lax.scan(body, init, split)
-    grads = jax.tree_util.tree_map(lambda g: g / c, grads)
-    return grads, out._replace(loss=out.loss / c)
+chunks = stepper_lib.chunks
+data_mesh = stepper_lib.data_mesh
 
 
 def make_optimizer(tcfg) -> optim.Optimizer:
@@ -127,39 +112,23 @@ def make_optimizer(tcfg) -> optim.Optimizer:
     return optim.adam(lr, weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm or None)
 
 
-def data_mesh() -> Mesh:
-    """A one-axis mesh ("data") over every device."""
-    return Mesh(np.array(jax.devices()), ("data",))
+def make_stepper(opt: optim.Optimizer, mcfg, tcfg, mesh: Mesh | None = None):
+    """Ours' jitted train step (params, state, pairs) -> (params, state, loss, Counts)."""
+    return stepper_lib.make_stepper(
+        opt, objective(mcfg, tcfg), microbatch=tcfg.microbatch, mesh=mesh, keyed=False
+    )
 
 
-class Stepper(NamedTuple):
-    step: Any  # jitted (params, state, pairs) -> (params, state, StepOut)
-    evaluate: Any  # jitted (params, pairs, weight [B]) -> StepOut of weighted sums
-    traces: dict  # {"step": n} traces of the step function so far
-    batch_sharding: NamedSharding
-    replicated: NamedSharding
-
-
-def make_stepper(opt: optim.Optimizer, mcfg, tcfg, mesh: Mesh | None = None) -> Stepper:
-    """The jitted train step and evaluation, with the batch axis sharded on `mesh`."""
-    mesh = mesh or data_mesh()
+@functools.lru_cache(maxsize=8)
+def _eval_program(mcfg, tcfg, mesh: Mesh):
+    """Jitted (params, pairs, weight [B]) -> StepOut of weighted sums over the batch."""
     batch_sh, repl = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
-    traces = {"step": 0}
 
-    def step(params, state, pairs):
-        traces["step"] += 1
-        grads, out = batch_gradient(params, pairs, mcfg, tcfg)
-        updates, state = opt.update(grads, state, params)
-        return optim.apply_updates(params, updates), state, out
-
-    def evaluate(params, pairs, weight):
+    def run(params, pairs, weight):
         out = jax.vmap(pair_objective, in_axes=(None, 0, None, None))(params, pairs, mcfg, tcfg)
         return StepOut(*(jnp.sum(x * weight) for x in out))
 
-    # No buffer donation: after a non-finite loss the previous params must survive.
-    step_jit = jax.jit(step, in_shardings=(repl, repl, batch_sh), out_shardings=repl)
-    eval_jit = jax.jit(evaluate, in_shardings=(repl, batch_sh, batch_sh), out_shardings=repl)
-    return Stepper(step_jit, eval_jit, traces, batch_sh, repl)
+    return jax.jit(run, in_shardings=(repl, batch_sh, batch_sh), out_shardings=repl)
 
 
 # ----------------------------------------------------------------------------------
@@ -182,19 +151,21 @@ def as_pairs(d: data_lib.PairData, sharding=None) -> graph_lib.Pair:
 
 
 def evaluate_split(
-    stepper: Stepper, params, d: data_lib.PairData, batch: int, mcfg=None, diagnose=True
+    params, d: data_lib.PairData, batch: int, mcfg, tcfg, diagnose=True, mesh=None
 ) -> dict:
-    """Mean loss, node accuracy and (with `mcfg` and `diagnose`) the covisibility
-    retrieval AUC (`diagnostics.retrieval_auc`) over a whole split (fixed batch shape)."""
-    diagnose = diagnose and mcfg is not None
+    """Mean loss, node accuracy and (with `diagnose`) the covisibility retrieval AUC
+    (`diagnostics.retrieval_auc`) over a whole split (fixed batch shape)."""
+    mesh = mesh or data_mesh()
+    program = _eval_program(mcfg, tcfg, mesh)
+    batch_sh = NamedSharding(mesh, P("data"))
     tot = np.zeros(3)
     for start in range(0, d.size, batch):
         idx = np.arange(start, start + batch)
         weight = (idx < d.size).astype(np.float32)
         chunk = d.take(np.minimum(idx, d.size - 1))
-        pairs = as_pairs(chunk, stepper.batch_sharding)
-        w = jax.device_put(weight, stepper.batch_sharding)
-        tot += np.array([float(x) for x in stepper.evaluate(params, pairs, w)])
+        pairs = as_pairs(chunk, batch_sh)
+        w = jax.device_put(weight, batch_sh)
+        tot += np.array([float(x) for x in program(params, pairs, w)])
     out = {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
     if diagnose:
         from acoid_jax import diagnostics, evaluate
@@ -209,12 +180,7 @@ def evaluate_split(
 # The loop.
 
 
-class TrainResult(NamedTuple):
-    params: Any
-    opt_state: Any
-    step: int
-    history: list
-    stopped: str  # "done", "time", "nan"
+TrainResult = stepper_lib.FitResult
 
 
 def _meta(cfg: config_lib.Config, step: int, manifest_hash: str, feat_dim: int) -> dict:
@@ -227,31 +193,22 @@ def _meta(cfg: config_lib.Config, step: int, manifest_hash: str, feat_dim: int) 
     }
 
 
-def _keep_metrics(path: Path, step: int) -> None:
-    """Drop the rows of `path` (metrics.jsonl) after `step`, atomically (temp + rename):
-    a resumed run redoes those steps, a fresh one (step 0) starts a new file."""
-    if not path.is_file():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            row_step = json.loads(line)["step"]
-        except (ValueError, KeyError, TypeError):
-            continue  # a torn last line of a killed run
-        if isinstance(row_step, int) and row_step <= step:
-            keep.append(line + "\n")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(keep))
-    os.replace(tmp, path)
+_keep_metrics = stepper_lib.keep_metrics  # old name (tests)
 
 
 def check_resume(cfg: config_lib.Config, out: Path, feat_dim: int | None = None) -> dict:
-    """The meta of `out`/checkpoint.npz if it can resume `cfg` (same [model] config and,
-    when given, `feat_dim`); raises CheckpointError / ConfigError before anything is
-    written."""
+    """The meta of `out`/checkpoint.npz if it can resume `cfg` (same [model] config, old
+    checkpoints' configs read as evaluation reads them, `migrate.config`, and, when given,
+    `feat_dim`); raises CheckpointError / ConfigError before anything is written."""
     ckpt = Path(out) / CHECKPOINT
     _, meta = checkpoint.read(ckpt)
-    if meta.get("config", {}).get("model") != config_lib.to_dict(cfg)["model"]:
+    try:
+        saved = migrate.config(meta["config"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise checkpoint.CheckpointError(
+            f"checkpoint {ckpt} has unusable metadata: {err}"
+        ) from None
+    if saved.model != cfg.model:
         raise config_lib.ConfigError(f"{ckpt} was trained with another [model] config")
     if feat_dim is not None and meta.get("feat_dim", feat_dim) != feat_dim:
         raise checkpoint.CheckpointError(
@@ -259,11 +216,6 @@ def check_resume(cfg: config_lib.Config, out: Path, feat_dim: int | None = None)
             f"{feat_dim} (another data.features or log format?)"
         )
     return meta
-
-
-def _append_jsonl(path: Path, row: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
 
 
 def train(
@@ -278,10 +230,10 @@ def train(
     quiet: bool = False,
     mesh: Mesh | None = None,
 ) -> TrainResult:
-    """Train from scratch (or resume from `out`/checkpoint.npz) up to cfg.train.steps."""
+    """Train from scratch (or resume from `out`/checkpoint.npz) up to cfg.train.steps,
+    through `stepper.fit` (the loop every method shares)."""
     tcfg, mcfg = cfg.train, cfg.model
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     mesh = mesh or data_mesh()
     if tcfg.batch % mesh.size:
         raise config_lib.ConfigError(
@@ -291,77 +243,32 @@ def train(
     opt = make_optimizer(tcfg)
     params = model.init(jax.random.key(tcfg.seed), mcfg, feat_dim)
     state = opt.init(params)
-    start, history = 0, []
-    ckpt = out / CHECKPOINT
+    start = 0
     if resume:
-        trees, meta = checkpoint.restore(ckpt, {"params": params, "opt_state": state})
-        if meta["config"]["model"] != config_lib.to_dict(cfg)["model"]:
-            raise config_lib.ConfigError(f"{ckpt} was trained with another [model] config")
-        params, state, start = trees["params"], trees["opt_state"], int(meta["step"])
-    writer = jax.process_index() == 0  # multi-process: process 0 writes the run folder
-    if writer:
-        _keep_metrics(out / "metrics.jsonl", start)  # steps after `start` are redone
-    stepper = make_stepper(opt, mcfg, tcfg, mesh)
-    params, state = jax.device_put((params, state), stepper.replicated)
-    total = tcfg.steps if steps is None else steps
-    bar = progress.bar(total, "train", initial=start, disable=quiet)
-    metrics_path = out / "metrics.jsonl"
-    t_start, stopped, step = time.perf_counter(), "done", start
-    seen_pairs, t_window = 0, time.perf_counter()
-    for step in range(start, total):
-        idx = batch_indices(train_data.size, tcfg.batch, step, tcfg.seed)
-        pairs = as_pairs(train_data.take(idx), stepper.batch_sharding)
-        new_params, new_state, res = stepper.step(params, state, pairs)
-        loss = float(res.loss)  # waits for the step (forced host devices need it)
-        if not math.isfinite(loss):
-            stopped = "nan"
-            print(
-                f"error: loss is {loss} at step {step + 1}; stopping. The last good "
-                f"checkpoint is kept at {ckpt} (if one was written).",
-                file=sys.stderr,
-            )
-            break
-        params, state = new_params, new_state
-        if stepper.traces["step"] > 1:
-            raise RuntimeError(f"train step retraced ({stepper.traces['step']} traces)")
-        seen_pairs += tcfg.batch
-        done = step + 1
-        row = {
-            "step": done,
-            "loss": loss,
-            "train_node_acc": float(res.hits) / max(float(res.count), 1),
-        }
-        if done % 10 == 0 or done == total:
-            now = time.perf_counter()
-            row["pairs_per_s"] = seen_pairs / max(now - t_window, 1e-9)
-            seen_pairs, t_window = 0, now
-            bar.set_postfix({"loss": f"{loss:.3f}", "pairs/s": f"{row['pairs_per_s']:.0f}"})
-        if (
-            val_data is not None
-            and val_data.size
-            and (done % tcfg.eval_every == 0 or done == total)
-        ):
-            val = evaluate_split(stepper, params, val_data, tcfg.batch, mcfg)
-            row |= {f"val_{k}": v for k, v in val.items()}
-        history.append(row)
-        if writer:
-            _append_jsonl(metrics_path, row)
-        bar.update(1)
-        timed_out = tcfg.max_minutes > 0 and time.perf_counter() - t_start > 60 * tcfg.max_minutes
-        if jax.process_count() > 1:  # every process stops at the same step: process 0's clock
-            timed_out = bool(multihost_utils.broadcast_one_to_all(np.bool_(timed_out)))
-        if writer and (done % tcfg.checkpoint_every == 0 or done == total or timed_out):
-            checkpoint.save(
-                ckpt,
-                {"params": params, "opt_state": state},
-                _meta(cfg, done, manifest_hash, feat_dim),
-            )
-        step = done
-        if timed_out:
-            stopped = "time"
-            break
-    bar.close()
-    return TrainResult(params, state, step, history, stopped)
+        check_resume(cfg, out, feat_dim)
+        params, state, meta = stepper_lib.resume(out, params, state)
+        start = int(meta["step"])
+    evaluate = None
+    if val_data is not None and val_data.size:
+        evaluate = lambda p: evaluate_split(p, val_data, tcfg.batch, mcfg, tcfg, mesh=mesh)  # noqa: E731
+    return stepper_lib.fit(
+        make_stepper(opt, mcfg, tcfg, mesh),
+        params,
+        state,
+        lambda step: as_pairs(
+            train_data.take(batch_indices(train_data.size, tcfg.batch, step, tcfg.seed))
+        ),
+        steps=tcfg.steps if steps is None else steps,
+        start=start,
+        summarize=lambda c: {"train_node_acc": float(c.hits) / max(float(c.count), 1)},
+        evaluate=evaluate,
+        eval_every=tcfg.eval_every,
+        run=stepper_lib.Run(
+            out, lambda done: _meta(cfg, done, manifest_hash, feat_dim), tcfg.checkpoint_every
+        ),
+        max_minutes=tcfg.max_minutes,
+        quiet=quiet,
+    )
 
 
 # ----------------------------------------------------------------------------------

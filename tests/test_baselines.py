@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import types
 
@@ -373,9 +374,10 @@ def test_fit_learns_and_compiles_once(name, tiny_sets):
     counted, calls = _counting(mod)
     res = fit(counted, cfg, train, steps=60, batch=8, lr=1e-2, seed=0)
     assert calls["n"] == 1, f"loss traced {calls['n']} times over 60 steps"
-    assert res.history.shape == (60,) and np.all(np.isfinite(res.history))
+    hist = common.losses(res)
+    assert hist.shape == (60,) and np.all(np.isfinite(hist)) and res.stopped == "done"
     assert all(np.all(np.isfinite(a)) for a in jax.tree_util.tree_leaves(res.params))
-    assert res.history[-10:].mean() < 0.5 * res.history[:10].mean()
+    assert hist[-10:].mean() < 0.5 * hist[:10].mean()
     if name != "bdgm":
         acc, chance = _accuracy(mod, cfg, res.params, held_out)
     else:  # accuracy of the mean MC prediction before rejection, and its uncertainty
@@ -408,5 +410,48 @@ def test_fit_weights_a_module_with_loss_parts_over_the_batch(tiny_sets):
     idx = common.batch_order(train.size, 8, 1, 3)[0]
     n_ego = train.ego.mask[idx, -1].sum(-1)
     n_col = train.collab.mask[idx, -1].sum(-1)
-    assert res.history[0] == pytest.approx(n_ego.sum() / n_col.sum(), rel=1e-6)
-    assert abs(res.history[0] - np.mean(n_ego / n_col)) > 1e-3  # the two weightings differ
+    loss = common.losses(res)[0]
+    assert loss == pytest.approx(n_ego.sum() / n_col.sum(), rel=1e-6)
+    assert abs(loss - np.mean(n_ego / n_col)) > 1e-3  # the two weightings differ
+
+
+def _leaves(tree):
+    return [np.asarray(a) for a in jax.tree_util.tree_leaves(tree)]
+
+
+@pytest.mark.parametrize("name", ["gcn_gm", "dgmc"])
+def test_fit_resumes_bitwise_and_writes_the_run_folder(name, tiny_sets, tmp_path):
+    """A baseline trains through the loop ours uses: metrics.jsonl, checkpoints, and a run
+    stopped at step 4 and resumed to 8 ends bitwise where an uninterrupted run ends
+    (batches and keys are functions of (seed, step)); micro-batches give the same loss."""
+    from acoid_jax import stepper
+
+    train, _ = tiny_sets
+    mod, cfg = BASELINES[name], CFGS[name]
+    kw = dict(steps=8, batch=8, lr=1e-2, seed=1)
+    meta = lambda step: {"step": step, "config": {name: dataclasses.asdict(cfg)}}  # noqa: E731
+    straight = fit(mod, cfg, train, **kw)
+    run = stepper.Run(tmp_path, meta, checkpoint_every=2)
+    fit(mod, cfg, train, **{**kw, "steps": 4}, run=run)
+    resumed = fit(mod, cfg, train, **kw, run=run, resume=True)
+    assert resumed.step == 8 and len(resumed.history) == 4
+    for a, b in zip(_leaves(straight.params), _leaves(resumed.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 9))
+    np.testing.assert_array_equal([r["loss"] for r in rows], common.losses(straight))
+    if name == "gcn_gm":  # per-pair-mean loss: micro-batches average to the batch loss
+        chunked = fit(mod, cfg, train, **kw, microbatch=4)
+        np.testing.assert_allclose(common.losses(chunked)[0], common.losses(straight)[0], rtol=1e-5)
+
+
+def test_fit_stops_on_a_non_finite_loss_keeping_the_last_good_params(tiny_sets):
+    train, _ = tiny_sets
+    mod = types.SimpleNamespace(
+        init=lambda key, cfg, f: {"w": jnp.float32(1.0)},
+        # finite for w > 0.95: the first step (lr 0.1, Adam moves w by ~0.1) makes it NaN
+        loss=lambda p, pair, cfg, *, key: jnp.where(p["w"] > 0.95, p["w"], jnp.nan),
+    )
+    res = fit(mod, None, train, steps=5, batch=8, lr=0.1, seed=0)
+    assert res.stopped == "nan" and res.step == 1
+    assert float(res.params["w"]) == pytest.approx(0.9, abs=1e-3)

@@ -67,11 +67,10 @@ def test_learns_and_shuffled_control_does_not(dataset, tmp_path):
     first = np.mean([r["loss"] for r in res.history[:10]])
     last = np.mean([r["loss"] for r in res.history[-10:]])
     assert last < 0.6 * first, (first, last)
-    stepper = train.make_stepper(train.make_optimizer(cfg.train), cfg.model, cfg.train)
-    acc = train.evaluate_split(stepper, res.params, va, 8)["node_acc"]
+    acc = train.evaluate_split(res.params, va, 8, cfg.model, cfg.train)["node_acc"]
 
     ctl = train.train(cfg, shuffled_labels(tr), None, tmp_path / "b", quiet=True)
-    ctl_acc = train.evaluate_split(stepper, ctl.params, va, 8)["node_acc"]
+    ctl_acc = train.evaluate_split(ctl.params, va, 8, cfg.model, cfg.train)["node_acc"]
     chance = 1.0 / np.mean(va.ego.mask[:, -1].sum(-1))
     assert acc > 0.7 and acc > 2.5 * chance and acc > ctl_acc + 0.25, (acc, ctl_acc, chance)
 
@@ -88,8 +87,8 @@ def test_step_compiles_once(dataset):
     params, state = jax.device_put((params, opt.init(params)), stepper.replicated)
     for s in range(4):
         pairs = train.as_pairs(tr.take(train.batch_indices(tr.size, 8, s, 0)))
-        params, state, out = stepper.step(params, state, pairs)
-        float(out.loss)
+        params, state, loss, _ = stepper.step(params, state, pairs)
+        float(loss)
     assert stepper.traces["step"] == 1
 
 
@@ -193,10 +192,10 @@ SHARDED = textwrap.dedent(
     for mesh in (train.data_mesh(), jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))):
         st = train.make_stepper(opt, cfg.model, cfg.train, mesh)
         b = jax.device_put(batch, st.batch_sharding)
-        p, s, o = st.step(params, opt.init(params), b)
+        p, s, o, _ = st.step(params, opt.init(params), b)
         grad = jax.jit(jax.grad(loss), in_shardings=(st.replicated, st.batch_sharding),
                        out_shardings=st.replicated)(params, b)
-        outs.append((jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(grad), float(o.loss)))
+        outs.append((jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(grad), float(o)))
     (pa, ga, la), (pb, gb, lb) = outs
     assert abs(la - lb) < 1e-5 * max(1, abs(la)), (la, lb)
     # the all-reduced gradient equals the one-device gradient (to rounding of the largest)
@@ -270,3 +269,39 @@ def test_checkpoint_rejects_corrupt_file(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="not found"):
         checkpoint.read(tmp_path / "none.npz")
     json.dumps({})
+
+
+def test_resume_and_evaluation_read_an_old_checkpoint_alike(dataset, tmp_path):
+    """A checkpoint written before `model.last_activation` existed was trained with the
+    activation on every layer: evaluation and `--resume` both read it so (migrate.config),
+    and resuming it under today's default (False) is refused before anything is written."""
+    from acoid_jax import checkpoint, eval_inputs
+
+    tr, _ = dataset
+    old = tiny_cfg("--train.steps", "2", "--model.last_activation", "true")
+    train.train(old, tr, None, tmp_path, quiet=True)
+    arrays, meta = checkpoint.read(tmp_path / train.CHECKPOINT)
+    del meta["config"]["model"]["last_activation"]
+    trees, _ = checkpoint.restore(tmp_path / train.CHECKPOINT, _templates(old, tr))
+    checkpoint.save(tmp_path / train.CHECKPOINT, trees, meta)
+    _, cfg, _ = eval_inputs.load_checkpoint(tmp_path)
+    assert cfg.model.last_activation is True
+    train.check_resume(old, tmp_path)  # no error
+    res = train.train(
+        tiny_cfg("--train.steps", "4", "--model.last_activation", "true"),
+        tr,
+        None,
+        tmp_path,
+        quiet=True,
+        resume=True,
+    )
+    assert res.step == 4 and len(res.history) == 2
+    with pytest.raises(C.ConfigError, match="another \\[model\\] config"):
+        train.check_resume(tiny_cfg("--train.steps", "4"), tmp_path)
+
+
+def _templates(cfg, tr):
+    from acoid_jax import model
+
+    params = model.init(jax.random.key(0), cfg.model, tr.ego.feat.shape[-1])
+    return {"params": params, "opt_state": train.make_optimizer(cfg.train).init(params)}

@@ -5,7 +5,8 @@
 * a dense, masked SplineCNN (Fey et al. 2018): continuous degree-1 B-spline kernels over
   pseudo-coordinates of the spatial neighbours within a radius;
 * masked column distributions and the negative log-likelihood of the true matches;
-* a generic training loop `fit` (one compiled step, our Adam, deterministic batches).
+* `fit`: training through `acoid_jax.stepper`, the loop ours uses (our Adam,
+  deterministic batches, checkpoints).
 
 Conventions of every baseline: for one pair, the ego is the receiver (rows, its valid
 current-frame nodes) and the collaborator the sender (columns); `probs[i, j]` is the
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from acoid_jax import nn, optim
+from acoid_jax import nn, optim, stepper
 from acoid_jax.graph import Pair, STGraph
 
 PSEUDO = ("cartesian", "cartesian_max", "polar", "distance")
@@ -346,9 +347,7 @@ def default_key(key: Array | None) -> Array:
 # Training.
 
 
-class FitResult(NamedTuple):
-    params: Any  # the trained params
-    history: np.ndarray  # [steps] float32 mean batch loss per step
+FitResult = stepper.FitResult
 
 
 def batch_order(n: int, batch: int, steps: int, seed: int) -> np.ndarray:
@@ -366,6 +365,24 @@ def batch_order(n: int, batch: int, steps: int, seed: int) -> np.ndarray:
     return flat.reshape(steps, batch)
 
 
+def objective(module, cfg) -> stepper.Objective:
+    """`module`'s training loss over a batch as a `stepper` objective (no aux), one key
+    per pair split from the step's key. A module with `loss_parts` (DGMC) is weighted as
+    published: the NLL averaged over every true match of the batch (sum of per-pair sums /
+    sum of per-pair counts), not per pair; any other module: the mean of `module.loss`."""
+
+    def batch_loss(p, pairs: Pair, key):
+        keys = jax.random.split(key, pairs.ego.mask.shape[0])
+        if hasattr(module, "loss_parts"):
+            parts = jax.vmap(lambda pr, k: module.loss_parts(p, pr, cfg, key=k))(pairs, keys)
+            tot = jnp.sum(parts, axis=0)
+            return tot[0] / jnp.maximum(tot[1], 1.0), ()
+        per_pair = jax.vmap(lambda pr, k: module.loss(p, pr, cfg, key=k))(pairs, keys)
+        return jnp.mean(per_pair), ()
+
+    return batch_loss
+
+
 def fit(
     module,
     cfg,
@@ -377,16 +394,22 @@ def fit(
     seed: int = 0,
     clip_norm: float | None = 10.0,
     params=None,
+    microbatch: int = 0,
+    evaluate=None,
+    eval_every: int = 0,
+    run: stepper.Run | None = None,
+    resume: bool = False,
+    quiet: bool = True,
 ) -> FitResult:
-    """Train `module` (gcn_gm, dgmc or bdgm) on `train_data` (a `data.PairData`).
+    """Train `module` (gcn_gm, dgmc or bdgm) on `train_data` (a `data.PairData`) through
+    `stepper.fit`, the loop ours trains with: one compiled step (micro-batching, sharded
+    batch axis, retrace guard), NaN stop, optional validation `evaluate(params) -> dict`
+    every `eval_every` steps, and with `run` metrics.jsonl, checkpoints and `resume`.
 
-    One jitted step: value_and_grad of the mean over `vmap(module.loss)` of a batch (for
-    a module with `loss_parts`, e.g. DGMC: its summed parts' ratio, the published batch
-    weighting), then our Adam. Batches are deterministic given `seed` (`batch_order`),
-    always full, so the step compiles once. `params` continues from given params instead of init.
+    Batches are deterministic given `seed` (`batch_order`), always full; the step's key
+    is fold_in(k_train, step). `params` continues from given params instead of init.
     """
-    ego, col = train_data.ego, train_data.collab
-    feat_dim = int(ego.feat.shape[-1])
+    feat_dim = int(train_data.ego.feat.shape[-1])
     opt = optim.adam(lr, clip_norm=clip_norm)
 
     def start(key, given):
@@ -394,37 +417,41 @@ def fit(
         p = module.init(k_init, cfg, feat_dim) if given is None else given
         return p, opt.init(p), k_train
 
-    def batch_loss(p, e, c, k):
-        keys = jax.random.split(k, e.mask.shape[0])
-        if hasattr(module, "loss_parts"):
-            # the published weighting: the NLL averaged over every true match of the
-            # batch (sum of per-pair sums / sum of per-pair counts), not per pair
-            parts = jax.vmap(lambda ee, cc, kk: module.loss_parts(p, Pair(ee, cc), cfg, key=kk))
-            tot = jnp.sum(parts(e, c, keys), axis=0)
-            return tot[0] / jnp.maximum(tot[1], 1.0)
-        per_pair = jax.vmap(lambda ee, cc, kk: module.loss(p, Pair(ee, cc), cfg, key=kk))
-        return jnp.mean(per_pair(e, c, keys))
-
-    @jax.jit
-    def step(p, s, e, c, k_train, i):
-        value, grads = jax.value_and_grad(batch_loss)(p, e, c, jax.random.fold_in(k_train, i))
-        updates, s = opt.update(grads, s, p)
-        return optim.apply_updates(p, updates), s, value
-
-    # one program each for the start and the step: eager, every small op compiles alone
+    # one program for the start: eager, every small op of an init compiles alone
     params, state, k_train = jax.jit(start)(jax.random.key(seed), params)
+    first = 0
+    if resume:
+        if run is None:
+            raise ValueError("resume needs a run folder (run=stepper.Run(...))")
+        params, state, meta = stepper.resume(run.out, params, state)
+        first = int(meta["step"])
     order = batch_order(train_data.size, batch, steps, seed)
-    ego_np = STGraph(*(np.asarray(a) for a in ego))
-    col_np = STGraph(*(np.asarray(a) for a in col))
-    losses = []
-    for i in range(steps):
-        idx = order[i]
-        e = STGraph(*(a[idx] for a in ego_np))
-        c = STGraph(*(a[idx] for a in col_np))
-        params, state, value = step(params, state, e, c, k_train, np.int32(i))
-        losses.append(value)
-    history = np.asarray(jax.device_get(losses), np.float32).reshape(steps)
-    return FitResult(params, history.astype(np.float32))
+    ego = STGraph(*(np.asarray(a) for a in train_data.ego))
+    col = STGraph(*(np.asarray(a) for a in train_data.collab))
+
+    def batch_at(step: int) -> Pair:
+        idx = order[step]
+        return Pair(STGraph(*(a[idx] for a in ego)), STGraph(*(a[idx] for a in col)))
+
+    return stepper.fit(
+        stepper.make_stepper(opt, objective(module, cfg), microbatch=microbatch),
+        params,
+        state,
+        batch_at,
+        steps=steps,
+        start=first,
+        key=k_train,
+        evaluate=evaluate,
+        eval_every=eval_every,
+        run=run,
+        desc=getattr(module, "__name__", "baseline").rsplit(".", 1)[-1],
+        quiet=quiet,
+    )
+
+
+def losses(res: FitResult) -> np.ndarray:
+    """[steps] float32 training loss per step of a fit."""
+    return np.asarray([r["loss"] for r in res.history], np.float32)
 
 
 def batched_probs(module, params, cfg, pairs: Pair, received: Array, *, key=None) -> Array:
