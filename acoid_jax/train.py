@@ -4,272 +4,45 @@ With no arguments it runs the embedded default: simulate the default scenario (c
 under data/logs), build the pair dataset (cached under data/cache), train for a few
 minutes on a CPU, evaluate on the held-out test runs and print the metrics table.
 
-One jitted train step over a vmapped batch of pairs; the batch axis is sharded over a
-``jax.sharding.Mesh`` of all devices (params and optimizer state replicated; the
-compiler inserts the gradient all-reduce), so one device and many run the same code.
-The step is traced once: a retrace after the first step is an error.
+The training itself (objective, step, loop) is the library module `acoid_jax.training`,
+whose names this module re-exports; this one is the command: flags, the run folder, the
+final report and the learning curve.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
-import numpy as np
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
 
-from acoid_jax import checkpoint, cli, losses, migrate, model, optim
+from acoid_jax import cli
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
-from acoid_jax import graph as graph_lib
-from acoid_jax import stepper as stepper_lib
-
-CHECKPOINT = stepper_lib.CHECKPOINT
-
-
-class StepOut(NamedTuple):
-    loss: jax.Array  # [] mean loss over the batch
-    hits: jax.Array  # [] collaborator covisible nodes matched right (argmax)
-    count: jax.Array  # [] collaborator covisible nodes
-
-
-# ----------------------------------------------------------------------------------
-# The objective for one pair, and its batch version.
-
-
-def pair_objective(params, pair: graph_lib.Pair, mcfg, tcfg) -> StepOut:
-    """Training loss (`tcfg.loss`) and argmax node-matching counts of one pair (current frame)."""
-    # One vmap over the stacked pair: the network is compiled once, not twice.
-    both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), pair.ego, pair.collab)
-    m, z, _ = jax.vmap(model.embed, in_axes=(None, 0, None))(params, both, mcfg)
-    (m_e, m_c), (z_e, z_c) = m, z
-    corr = graph_lib.correspondence(pair)
-    cov_e, cov_c = graph_lib.covisible(pair)
-    mask_e, mask_c = pair.ego.mask[-1], pair.collab.mask[-1]
-    loss = losses.pair_loss(
-        tcfg.loss,
-        m_e[-1],
-        mask_e,
-        z_e,
-        m_c[-1],
-        mask_c,
-        z_c,
-        corr,
-        cov_e,
-        cov_c,
-        gamma=tcfg.gamma,
-        delta_p=tcfg.delta_p,
-        delta_n=tcfg.delta_n,
-        temperature=tcfg.temperature,
-        covis_weight=tcfg.covis_weight,
-    )
-    hits, count = losses.node_match_accuracy(m_e[-1], mask_e, m_c[-1], mask_c, corr)
-    return StepOut(loss, hits, count)
-
-
-class Counts(NamedTuple):
-    hits: jax.Array  # [] collaborator covisible nodes matched right (argmax), batch sum
-    count: jax.Array  # [] collaborator covisible nodes, batch sum
-
-
-def batch_objective(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[jax.Array, Counts]:
-    """Mean loss over a batch [B, ...] (the gradient target) and summed counts."""
-    out = jax.vmap(pair_objective, in_axes=(None, 0, None, None))(params, pairs, mcfg, tcfg)
-    return jnp.mean(out.loss), Counts(jnp.sum(out.hits), jnp.sum(out.count))
-
-
-def objective(mcfg, tcfg) -> stepper_lib.Objective:
-    """Ours as a `stepper` objective (it draws nothing: the key is ignored)."""
-    return lambda params, pairs, key=None: batch_objective(params, pairs, mcfg, tcfg)
-
-
-def batch_gradient(params, pairs: graph_lib.Pair, mcfg, tcfg) -> tuple[Any, StepOut]:
-    """Gradient of the mean batch loss and the summed counts, in micro-batches of
-    `tcfg.microbatch` (`stepper.batch_gradient`)."""
-    grads, loss, counts = stepper_lib.batch_gradient(
-        objective(mcfg, tcfg), params, pairs, None, tcfg.microbatch
-    )
-    return grads, StepOut(loss, *counts)
-
-
-chunks = stepper_lib.chunks
-data_mesh = stepper_lib.data_mesh
-
-
-def make_optimizer(tcfg) -> optim.Optimizer:
-    lr = (
-        optim.warmup_cosine(tcfg.lr, tcfg.warmup, tcfg.steps, final=0.1 * tcfg.lr)
-        if tcfg.warmup > 0 and tcfg.steps > tcfg.warmup
-        else tcfg.lr
-    )
-    return optim.adam(lr, weight_decay=tcfg.weight_decay, clip_norm=tcfg.clip_norm or None)
-
-
-def make_stepper(opt: optim.Optimizer, mcfg, tcfg, mesh: Mesh | None = None):
-    """Ours' jitted train step (params, state, pairs) -> (params, state, loss, Counts)."""
-    return stepper_lib.make_stepper(
-        opt, objective(mcfg, tcfg), microbatch=tcfg.microbatch, mesh=mesh, keyed=False
-    )
-
-
-@functools.lru_cache(maxsize=8)
-def _eval_program(mcfg, tcfg, mesh: Mesh):
-    """Jitted (params, pairs, weight [B]) -> StepOut of weighted sums over the batch."""
-    batch_sh, repl = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
-
-    def run(params, pairs, weight):
-        out = jax.vmap(pair_objective, in_axes=(None, 0, None, None))(params, pairs, mcfg, tcfg)
-        return StepOut(*(jnp.sum(x * weight) for x in out))
-
-    return jax.jit(run, in_shardings=(repl, batch_sh, batch_sh), out_shardings=repl)
-
-
-# ----------------------------------------------------------------------------------
-# Batches: a pure function of (seed, step), so a resumed run sees the same batches.
-
-
-def batch_indices(n: int, batch: int, step: int, seed: int) -> np.ndarray:
-    """Indices of the pairs in batch `step`: epochs of seeded permutations."""
-    per_epoch = max(n // batch, 1)
-    epoch, i = divmod(step, per_epoch)
-    perm = np.random.default_rng([seed, epoch]).permutation(n)
-    if n < batch:
-        perm = np.resize(perm, batch)
-    return perm[i * batch : (i + 1) * batch]
-
-
-def as_pairs(d: data_lib.PairData, sharding=None) -> graph_lib.Pair:
-    pair = graph_lib.Pair(d.ego, d.collab)
-    return jax.device_put(pair, sharding) if sharding is not None else pair
-
-
-def evaluate_split(
-    params, d: data_lib.PairData, batch: int, mcfg, tcfg, diagnose=True, mesh=None
-) -> dict:
-    """Mean loss, node accuracy and (with `diagnose`) the covisibility retrieval AUC
-    (`diagnostics.retrieval_auc`) over a whole split (fixed batch shape)."""
-    mesh = mesh or data_mesh()
-    program = _eval_program(mcfg, tcfg, mesh)
-    batch_sh = NamedSharding(mesh, P("data"))
-    tot = np.zeros(3)
-    for start in range(0, d.size, batch):
-        idx = np.arange(start, start + batch)
-        weight = (idx < d.size).astype(np.float32)
-        chunk = d.take(np.minimum(idx, d.size - 1))
-        pairs = as_pairs(chunk, batch_sh)
-        w = jax.device_put(weight, batch_sh)
-        tot += np.array([float(x) for x in program(params, pairs, w)])
-    out = {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
-    if diagnose:
-        from acoid_jax import diagnostics, evaluate
-
-        out["retrieval_auc"] = diagnostics.retrieval_auc(
-            evaluate.embed_split(params, mcfg, d, batch)
-        )
-    return out
-
-
-# ----------------------------------------------------------------------------------
-# The loop.
-
-
-TrainResult = stepper_lib.FitResult
-
-
-def _meta(cfg: config_lib.Config, step: int, manifest_hash: str, feat_dim: int) -> dict:
-    return {
-        "step": step,
-        "config": config_lib.to_dict(cfg),
-        "manifest_hash": manifest_hash,
-        "feat_dim": feat_dim,
-        "format": 1,
-    }
-
-
-_keep_metrics = stepper_lib.keep_metrics  # old name (tests)
-
-
-def check_resume(cfg: config_lib.Config, out: Path, feat_dim: int | None = None) -> dict:
-    """The meta of `out`/checkpoint.npz if it can resume `cfg` (same [model] config, old
-    checkpoints' configs read as evaluation reads them, `migrate.config`, and, when given,
-    `feat_dim`); raises CheckpointError / ConfigError before anything is written."""
-    ckpt = Path(out) / CHECKPOINT
-    _, meta = checkpoint.read(ckpt)
-    try:
-        saved = migrate.config(meta["config"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise checkpoint.CheckpointError(
-            f"checkpoint {ckpt} has unusable metadata: {err}"
-        ) from None
-    if saved.model != cfg.model:
-        raise config_lib.ConfigError(f"{ckpt} was trained with another [model] config")
-    if feat_dim is not None and meta.get("feat_dim", feat_dim) != feat_dim:
-        raise checkpoint.CheckpointError(
-            f"{ckpt} was trained on {meta['feat_dim']} features per node, this dataset has "
-            f"{feat_dim} (another data.features or log format?)"
-        )
-    return meta
-
-
-def train(
-    cfg: config_lib.Config,
-    train_data: data_lib.PairData,
-    val_data: data_lib.PairData | None,
-    out: str | Path,
-    *,
-    manifest_hash: str = "",
-    resume: bool = False,
-    steps: int | None = None,
-    quiet: bool = False,
-    mesh: Mesh | None = None,
-) -> TrainResult:
-    """Train from scratch (or resume from `out`/checkpoint.npz) up to cfg.train.steps,
-    through `stepper.fit` (the loop every method shares)."""
-    tcfg, mcfg = cfg.train, cfg.model
-    out = Path(out)
-    mesh = mesh or data_mesh()
-    if tcfg.batch % mesh.size:
-        raise config_lib.ConfigError(
-            f"train.batch ({tcfg.batch}) must be a multiple of the device count ({mesh.size})"
-        )
-    feat_dim = int(train_data.ego.feat.shape[-1])
-    opt = make_optimizer(tcfg)
-    params = model.init(jax.random.key(tcfg.seed), mcfg, feat_dim)
-    state = opt.init(params)
-    start = 0
-    if resume:
-        check_resume(cfg, out, feat_dim)
-        params, state, meta = stepper_lib.resume(out, params, state)
-        start = int(meta["step"])
-    evaluate = None
-    if val_data is not None and val_data.size:
-        evaluate = lambda p: evaluate_split(p, val_data, tcfg.batch, mcfg, tcfg, mesh=mesh)  # noqa: E731
-    return stepper_lib.fit(
-        make_stepper(opt, mcfg, tcfg, mesh),
-        params,
-        state,
-        lambda step: as_pairs(
-            train_data.take(batch_indices(train_data.size, tcfg.batch, step, tcfg.seed))
-        ),
-        steps=tcfg.steps if steps is None else steps,
-        start=start,
-        summarize=lambda c: {"train_node_acc": float(c.hits) / max(float(c.count), 1)},
-        evaluate=evaluate,
-        eval_every=tcfg.eval_every,
-        run=stepper_lib.Run(
-            out, lambda done: _meta(cfg, done, manifest_hash, feat_dim), tcfg.checkpoint_every
-        ),
-        max_minutes=tcfg.max_minutes,
-        quiet=quiet,
-    )
-
+from acoid_jax.training import (  # noqa: F401 (the library part of this command)
+    CHECKPOINT,
+    Counts,
+    StepOut,
+    TrainResult,
+    _eval_program,
+    _keep_metrics,
+    _meta,
+    as_pairs,
+    batch_gradient,
+    batch_indices,
+    batch_objective,
+    check_resume,
+    chunks,
+    data_mesh,
+    evaluate_split,
+    make_optimizer,
+    make_stepper,
+    objective,
+    pair_objective,
+    train,
+)
 
 # ----------------------------------------------------------------------------------
 # CLI.
@@ -401,9 +174,9 @@ def write_learning_curve(out: Path, cfg: config_lib.Config, val_data) -> Path | 
 
 def final_report(cfg: config_lib.Config, params, splits: dict) -> dict:
     """Metrics on the test split: CoID (P/R/F1/BIS) with the sharing protocol."""
-    from acoid_jax import evaluate
+    from acoid_jax import coid_eval
 
-    return evaluate.report(cfg, params, splits)
+    return coid_eval.report(cfg, params, splits)
 
 
 def default_config() -> config_lib.Config:

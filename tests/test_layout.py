@@ -10,9 +10,9 @@ cycle, the core (CORE) may import only the core and `config`, and no module may 
 command module (COMMANDS); the cycles of the full graph are printed, not failed on.
 
 Size: every module over SOFT_LIMIT lines outside acoid_jax/sim/ is printed, and none may
-exceed CEILING, which is set to the largest such module on the day this test was written
-(evaluate.py, 631 lines; 565 once the report tables moved out): the ceiling can only go
-down. Lower it when the largest module shrinks; never raise it.
+exceed CEILING: 400 lines, the issue-16 target, reached in session 5 by splitting
+evaluate (was 631), config, data, io/coid_scene, train (training) and baselines/common
+(spline). The ceiling can only go down; never raise it.
 """
 
 import ast
@@ -21,7 +21,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "acoid_jax"
 ROOT = PACKAGE.name
 SOFT_LIMIT = 400  # lines; STYLE.md: modules of one concept, roughly 100-400 lines
-CEILING = 565  # the largest module outside sim/ when this test was written; only lower it
+CEILING = 400  # no module outside sim/ is longer (was 565 until session 5); only lower it
 
 # The layers of docs/architecture.md. Core: pure JAX over one example; it may import the
 # core and `config` (frozen dataclasses, no I/O; their checks in `config_rules`, which
