@@ -230,6 +230,9 @@ def run_baseline(name: str, cfg, splits, seed: int, sizes: Sizes, *, log=print) 
     )
     last = {k: np.asarray(getattr(met, k))[-1] for k in METRICS}  # after the last round
     row = {k: float(v[0]) for k, v in last.items()} | {"tau": b.tau}
+    # node accuracy (no budget), as ours and the references report it (issue 17)
+    row["node_acc"] = protocol.node_accuracy(b.module, b.params, b.cfg, as_pair(splits["test"]))
+    row["val_node_acc"] = protocol.node_accuracy(b.module, b.params, b.cfg, as_pair(splits["val"]))
     log(f"    {name} (seed {seed}): {time.perf_counter() - t0:.0f} s, tau={b.tau:.3f}")
     return row
 

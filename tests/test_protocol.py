@@ -161,3 +161,31 @@ def test_one_program_for_budgets_tau_and_params_of_one_shape(pairs):
     for b in ([1, 2], [3, 3]):
         protocol.choose_tau(mod, {"scale": jnp.float32(1.0)}, cfg, pairs, np.array(b), k_max=6)
     assert protocol.n_traces() - before == 4  # choose_tau: one program for both budgets
+
+
+def test_node_accuracy_is_ours_diagnostic_for_a_baseline():
+    """A baseline's node accuracy counts what ours' does (`losses.node_match_accuracy`):
+    the oracle scores 1; a matcher whose probabilities are ours' similarities m_i . m'_j
+    scores exactly ours' hits / count; batching (padded last chunk) changes nothing."""
+    from acoid_jax import losses
+
+    d = data.synthetic_pairs(11, window=3, slots=6, feat_dim=4, seed=3)
+    pairs = graph.Pair(d.ego, d.collab)
+    assert protocol.node_accuracy(ORACLE, None, None, pairs, batch=4) == 1.0
+
+    def sim_probs(params, pair, received, cfg, *, key=None):
+        s = pair.ego.feat[-1] @ pair.collab.feat[-1].T
+        return jax.nn.softmax(jnp.where(pair.ego.mask[-1][:, None], s, -1e9), axis=0)
+
+    sim = types.SimpleNamespace(probs=sim_probs)
+
+    def ours(pair):
+        g = graph.correspondence(pair)
+        e, c = pair.ego, pair.collab
+        return losses.node_match_accuracy(e.feat[-1], e.mask[-1], c.feat[-1], c.mask[-1], g)
+
+    hits, count = (float(jnp.sum(x)) for x in jax.vmap(ours)(pairs))
+    assert 0 < hits < count
+    for batch in (4, 11, 64):
+        got = protocol.node_accuracy(sim, None, None, pairs, batch=batch)
+        assert got == pytest.approx(hits / count, abs=1e-7)

@@ -24,7 +24,7 @@ import numpy as np
 
 from acoid_jax import metrics, sharing
 from acoid_jax.baselines.common import swap
-from acoid_jax.graph import Pair
+from acoid_jax.graph import Pair, correspondence
 from acoid_jax.matching import Match, choose_threshold
 
 
@@ -91,6 +91,20 @@ def _candidates(module, params, cfg, pair: Pair, budgets, key, k_max: int):
     return jnp.stack(probs), jnp.stack(correct), n_gt
 
 
+def node_hits(module, params, cfg, pair: Pair, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(hits, count) of the node accuracy, the diagnostic ours reports
+    (`losses.node_match_accuracy`): every valid collaborator node received, each
+    covisible one is a hit when the argmax of its column of `module.probs` over the ego
+    nodes is its true match. No budget, no τ."""
+    received = pair.collab.mask[-1]
+    y = module.probs(params, pair, received, cfg, key=key)  # [O_ego, O_col]
+    corr = correspondence(pair) & pair.ego.mask[-1][:, None] & received[None, :]
+    best = jnp.argmax(jnp.where(pair.ego.mask[-1][:, None], y, -1.0), axis=0)
+    hit = jnp.take_along_axis(corr, best[None], axis=0)[0]
+    query = jnp.any(corr, axis=0)
+    return jnp.sum(hit & query, dtype=jnp.float32), jnp.sum(query, dtype=jnp.float32)
+
+
 _TRACES = [0]
 _PROGRAMS: dict = {}
 
@@ -110,7 +124,8 @@ def _program(kind: str, module, cfg, k_max: int) -> Callable:
 
     * "candidates": x = budgets [R] -> `_candidates` per pair (τ unused);
     * "random": x = budgets [R] -> `pair_counts` per pair;
-    * "given": x = ShareResult [P, R, ...] -> `counts_given_sent` per pair.
+    * "given": x = ShareResult [P, R, ...] -> `counts_given_sent` per pair;
+    * "node_acc": x, τ unused -> `node_hits` per pair.
 
     module and cfg are closed over (cfg is static: shapes and Python branches of
     `module.probs` read it); everything that changes within a sweep is an argument."""
@@ -130,6 +145,11 @@ def _program(kind: str, module, cfg, k_max: int) -> Callable:
 
             def one(params, pair, k, res, tau):
                 return counts_given_sent(module, params, cfg, pair, res, k, tau)
+
+        elif kind == "node_acc":
+
+            def one(params, pair, k, _, tau):
+                return node_hits(module, params, cfg, pair, k)
 
         else:
             raise ValueError(f"unknown program kind {kind!r}")
@@ -213,3 +233,18 @@ def evaluate(
         parts.append(jax.tree_util.tree_map(lambda a, m=keep: a[:m], counts))
     counts = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
     return metrics.summarize(counts), counts
+
+
+def node_accuracy(module, params, cfg, pairs: Pair, *, seed: int = 0, batch: int = 64) -> float:
+    """Node accuracy over a batched Pair [P, ...] (`node_hits` summed, then divided):
+    the number Table I reports beside ours' and the references'."""
+    fn = _program("node_acc", module, cfg, 0)
+    n = int(pairs.ego.mask.shape[0])
+    keys = jax.random.split(jax.random.key(seed), n)
+    hits = count = 0.0
+    for (chunk, weight), start in zip(_chunks(pairs, n, batch), range(0, n, batch), strict=True):
+        idx = np.minimum(np.arange(start, start + batch), n - 1)
+        h, c = fn(params, chunk, keys[idx], jnp.zeros(()), _tau(0.0))
+        hits += float(jnp.sum(jnp.where(weight, h, 0.0)))
+        count += float(jnp.sum(jnp.where(weight, c, 0.0)))
+    return hits / max(count, 1.0)
