@@ -111,9 +111,19 @@ def correspondence(pair: Pair) -> Array:
 
     returns: [O_ego, O_col] bool
     """
-    e_obj, e_ok = pair.ego.obj[-1], pair.ego.mask[-1] & (pair.ego.obj[-1] >= 0)
-    c_obj, c_ok = pair.collab.obj[-1], pair.collab.mask[-1] & (pair.collab.obj[-1] >= 0)
-    return (e_obj[:, None] == c_obj[None, :]) & e_ok[:, None] & c_ok[None, :]
+    e, c = pair.ego, pair.collab
+    return same_object(e.obj[-1], e.mask[-1], c.obj[-1], c.mask[-1])
+
+
+def same_object(recv_obj: Array, recv_ok: Array, send_obj: Array, send_ok: Array) -> Array:
+    """The ground truth, defined once: slot pairs that see the same real object.
+
+    recv_obj [O], send_obj [O'] int object ids (-1: a false positive, matching nothing);
+    recv_ok [O], send_ok [O'] bool valid slots. returns: [O, O'] bool
+    """
+    recv_ok = recv_ok & (recv_obj >= 0)
+    send_ok = send_ok & (send_obj >= 0)
+    return (recv_obj[:, None] == send_obj[None, :]) & recv_ok[:, None] & send_ok[None, :]
 
 
 def covisible(pair: Pair) -> tuple[Array, Array]:

@@ -41,6 +41,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from acoid_jax import nn
+
 __all__ = [
     "coid_loss",
     "circle_terms",
@@ -67,19 +69,7 @@ def pairwise_distance(a: Array, b: Array) -> Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), sq * 0.0)
 
 
-def _masked_lse(x: Array, mask: Array, axis: int = -1) -> tuple[Array, Array]:
-    """log sum_{mask} exp(x) along axis, and whether any entry is valid.
-
-    Rows with no valid entry return 0 (flagged False) and a zero gradient.
-    """
-    low = jnp.finfo(x.dtype).min
-    xm = jnp.where(mask, x, low)
-    mx = jax.lax.stop_gradient(jnp.max(xm, axis=axis, keepdims=True))
-    any_ = jnp.any(mask, axis=axis)
-    mx = jnp.where(jnp.any(mask, axis=axis, keepdims=True), mx, 0.0)
-    s = jnp.sum(jnp.where(mask, jnp.exp(xm - mx), 0.0), axis=axis)
-    lse = jnp.log(jnp.where(any_, s, 1.0)) + jnp.squeeze(mx, axis)
-    return jnp.where(any_, lse, 0.0), any_
+_masked_lse = nn.masked_logsumexp
 
 
 def _paper_terms(dist: Array, pos: Array, neg: Array, *, gamma, delta_p, delta_n, hinge):

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from acoid_jax import nn
 from acoid_jax.sharing import PairEmbeddings
 
 METHODS = ("softmax", "sinkhorn")
@@ -52,20 +53,12 @@ class ThresholdChoice(NamedTuple):
 
 def _column_softmax(logits: jax.Array, mask: jax.Array) -> jax.Array:
     """Softmax over axis 0 restricted to `mask [O]`; an all-masked column gives zeros."""
-    x = jnp.where(mask[:, None], logits, jnp.finfo(logits.dtype).min)
-    p = jax.nn.softmax(x, axis=0)
-    return jnp.where(mask[:, None], p, 0.0)
+    return nn.masked_softmax(logits, mask[:, None], axis=0)
 
 
 def _masked_lse(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
     """logsumexp over `mask`ed entries; 0 where a row/column has none (keeps NaN away)."""
-    xm = jnp.where(mask, x, jnp.finfo(x.dtype).min)
-    mx = jnp.max(xm, axis=axis, keepdims=True)
-    mx = jnp.where(mx > jnp.finfo(x.dtype).min, mx, 0.0)
-    s = jnp.sum(jnp.where(mask, jnp.exp(xm - mx), 0.0), axis=axis, keepdims=True)
-    # double where: log of a safe value, then restore 0 where nothing was valid
-    out = jnp.log(jnp.where(s > 0, s, 1.0)) + mx
-    return jnp.squeeze(jnp.where(s > 0, out, 0.0), axis)
+    return nn.masked_logsumexp(x, mask, axis)[0]
 
 
 def sinkhorn_probs(

@@ -33,6 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from acoid_jax.graph import same_object
 from acoid_jax.matching import Match, coid
 from acoid_jax.sharing import PairEmbeddings, ShareResult
 
@@ -84,8 +85,7 @@ def direction_counts(recv_obj, recv_mask, send_obj, send_mask, sent, m: Match):
 
     Returns (tp, pred, gt, sent, query, covis, covis_sent) as int32 scalars.
     """
-    same = (recv_obj[:, None] == send_obj[None, :]) & (send_obj[None, :] >= 0)
-    same = same & recv_mask[:, None] & send_mask[None, :]  # [O_recv, O_send]
+    same = same_object(recv_obj, recv_mask, send_obj, send_mask)  # [O_recv, O_send]
     hit = jnp.take_along_axis(same, m.best[None, :], axis=0)[0]  # [O_send]
     covisible = same.any(0)
     sent = sent & send_mask

@@ -63,6 +63,24 @@ def masked_softmax(logits: Array, mask: Array, axis: int = -1) -> Array:
     return e / jnp.where(total > 0, total, 1.0)
 
 
+def masked_logsumexp(x: Array, mask: Array, axis: int = -1) -> tuple[Array, Array]:
+    """log sum_{mask} exp(x) along `axis`, and whether any entry is valid.
+
+    A row with no valid entry returns 0 (flagged False) and a zero gradient; the max
+    shift is held constant in the backward (it cancels mathematically).
+    x: [..., N], mask: broadcastable to x; returns two arrays of x's shape without `axis`.
+    """
+    mask = jnp.broadcast_to(mask, x.shape)
+    low = jnp.finfo(x.dtype).min
+    xm = jnp.where(mask, x, low)
+    mx = jax.lax.stop_gradient(jnp.max(xm, axis=axis, keepdims=True))
+    any_ = jnp.any(mask, axis=axis)
+    mx = jnp.where(jnp.any(mask, axis=axis, keepdims=True), mx, 0.0)
+    s = jnp.sum(jnp.where(mask, jnp.exp(xm - mx), 0.0), axis=axis)
+    lse = jnp.log(jnp.where(any_, s, 1.0)) + jnp.squeeze(mx, axis)
+    return jnp.where(any_, lse, 0.0), any_
+
+
 def masked_sum(x: Array, mask: Array, axis: int | tuple[int, ...]) -> Array:
     """Sum of x over the valid entries of `axis` (mask broadcast against x)."""
     return jnp.sum(jnp.where(mask, x, 0.0), axis=axis)

@@ -26,6 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from acoid_jax.graph import same_object
 from acoid_jax.matching import Match, ThresholdChoice, choose_threshold, coid
 from acoid_jax.metrics import (
     Metrics,
@@ -250,8 +251,7 @@ def threshold_candidates(pairs, budgets, policy, key, *, lam=LAMBDA, k_max=None,
             (c.col_to_ego, pair.ego, pair.col),
             (c.ego_to_col, pair.col, pair.ego),
         ):
-            same = (recv.obj[:, None] == send.obj[None, :]) & (send.obj[None, :] >= 0)
-            same = same & recv.mask[:, None] & send.mask[None, :]
+            same = same_object(recv.obj, recv.mask, send.obj, send.mask)
             hit = jnp.take_along_axis(same, m.best[None, :], axis=0)[0]
             out.append((m.prob, hit & (m.prob > 0), same.sum()))
         return tuple(jnp.stack(x) for x in zip(*out, strict=True))

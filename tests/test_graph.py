@@ -201,3 +201,15 @@ def test_stack_graphs_adds_batch_axis():
     assert b.feat.shape == (4, 2, 3, 3) and b.mask.shape == (4, 2, 3)
     batched = jax.vmap(G.spatial_attr)(b)
     np.testing.assert_allclose(batched[2], G.spatial_attr(gs[2]), rtol=1e-6)
+
+
+def test_same_object_is_the_one_ground_truth():
+    """`same_object` is what `correspondence` uses: equal ids >= 0 on valid slots only."""
+    recv_obj = jnp.array([3, 5, -1, 7, 5])
+    recv_ok = jnp.array([True, True, True, False, True])
+    send_obj = jnp.array([5, -1, 7, 3])
+    send_ok = jnp.array([True, True, True, True])
+    got = np.asarray(G.same_object(recv_obj, recv_ok, send_obj, send_ok))
+    want = np.zeros((5, 4), bool)
+    want[0, 3] = want[1, 0] = want[4, 0] = True  # slot 3 (id 7) is invalid; -1 never matches
+    np.testing.assert_array_equal(got, want)

@@ -73,3 +73,20 @@ def test_activation_lookup():
     assert nn.activation("relu")(jnp.array(-1.0)) == 0.0
     with pytest.raises(ValueError, match="allowed"):
         nn.activation("swish2")
+
+
+def test_masked_logsumexp_matches_the_dense_reference_and_is_safe_when_empty():
+    from acoid_jax import nn as nn_lib
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(4, 6)) * 5, jnp.float32)
+    mask = jnp.asarray(rng.random((4, 6)) < 0.6).at[2].set(False)
+    lse, any_ = nn_lib.masked_logsumexp(x, mask, axis=-1)
+    for i in range(4):
+        row = np.asarray(x[i])[np.asarray(mask[i])]
+        want = np.log(np.exp(row.astype(np.float64)).sum()) if row.size else 0.0
+        assert bool(any_[i]) == bool(row.size)
+        np.testing.assert_allclose(float(lse[i]), want, rtol=1e-5, atol=1e-6)
+    g = jax.grad(lambda v: nn_lib.masked_logsumexp(v, mask, axis=-1)[0].sum())(x)
+    assert np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(g)[2] == 0)
+    np.testing.assert_allclose(np.asarray(g).sum(-1), np.asarray(any_, np.float32), rtol=1e-5)

@@ -24,7 +24,7 @@ import numpy as np
 
 from acoid_jax import metrics, sharing
 from acoid_jax.baselines.common import swap
-from acoid_jax.graph import Pair, correspondence
+from acoid_jax.graph import Pair, correspondence, same_object
 from acoid_jax.matching import Match, choose_threshold
 
 
@@ -83,11 +83,11 @@ def _candidates(module, params, cfg, pair: Pair, budgets, key, k_max: int):
     probs, correct = [], []
     for p, held, recv, send in ((pair, sc, emb.ego, emb.col), (swap(pair), se, emb.col, emb.ego)):
         m = _match(module.probs(params, p, held, cfg, key=k_prob), held, 0.0)
-        same = (recv.obj[:, None] == send.obj[None, :]) & (send.obj[None, :] >= 0)
+        same = same_object(recv.obj, recv.mask, send.obj, send.mask)
         hit = jnp.take_along_axis(same, m.best[None, :], axis=0)[0]
         probs.append(jnp.where(held, m.prob, 0.0))
         correct.append(held & hit)
-    n_gt = 2 * jnp.sum((emb.ego.obj[:, None] == emb.col.obj[None, :]) & (emb.col.obj >= 0))
+    n_gt = 2 * jnp.sum(same_object(emb.ego.obj, emb.ego.mask, emb.col.obj, emb.col.mask))
     return jnp.stack(probs), jnp.stack(correct), n_gt
 
 

@@ -14,6 +14,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from acoid_jax.graph import same_object
+
 DIRECTIONS = ("col_to_ego", "ego_to_col")
 
 
@@ -101,8 +103,7 @@ def pair_links(data, out: Outcome, p: int, direction: str) -> tuple[list, list, 
             found.add((i, int(j)))
         else:
             wrong.append((i, int(j)))
-    same = (r_obj[:, None] == s_obj[None, :]) & (s_obj[None, :] >= 0)
-    same &= r_ok[:, None] & s_ok[None, :]
+    same = np.asarray(same_object(r_obj, r_ok, s_obj, s_ok))
     missed = [(int(i), int(j)) for i, j in zip(*np.nonzero(same), strict=True)]
     missed = [ij for ij in missed if ij not in found]
     return right, wrong, missed
