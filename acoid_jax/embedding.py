@@ -18,6 +18,7 @@ import numpy as np
 
 from acoid_jax import data as data_lib
 from acoid_jax import model
+from acoid_jax.batching import padded_chunks
 from acoid_jax.sharing import Embeddings, PairEmbeddings
 
 _TRACES: collections.Counter = collections.Counter()
@@ -73,8 +74,7 @@ def embed_split(params, model_cfg, data: data_lib.PairData, batch: int = 64) -> 
     chunk = min(int(batch), 1 << (n - 1).bit_length())
     fn = _embed_program(model_cfg)
     outs = []
-    for start in range(0, n, chunk):
-        idx = np.minimum(np.arange(start, start + chunk), n - 1)
-        part = data.take(idx)
+    for c in padded_chunks(n, chunk):
+        part = data.take(c.index)
         outs.append(fn(params, part.ego, part.collab))  # dispatched async; gathered below
     return jax.tree.map(lambda *x: jnp.concatenate(x)[:n], *outs)

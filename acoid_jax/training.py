@@ -26,6 +26,7 @@ from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax import graph as graph_lib
 from acoid_jax import stepper as stepper_lib
+from acoid_jax.batching import padded_chunks
 
 CHECKPOINT = stepper_lib.CHECKPOINT
 
@@ -155,12 +156,9 @@ def evaluate_split(
     program = _eval_program(mcfg, tcfg, mesh)
     batch_sh = NamedSharding(mesh, P("data"))
     tot = np.zeros(3)
-    for start in range(0, d.size, batch):
-        idx = np.arange(start, start + batch)
-        weight = (idx < d.size).astype(np.float32)
-        chunk = d.take(np.minimum(idx, d.size - 1))
-        pairs = as_pairs(chunk, batch_sh)
-        w = jax.device_put(weight, batch_sh)
+    for chunk in padded_chunks(d.size, batch) if d.size else ():
+        pairs = as_pairs(d.take(chunk.index), batch_sh)
+        w = jax.device_put(chunk.real.astype(np.float32), batch_sh)
         tot += np.array([float(x) for x in program(params, pairs, w)])
     out = {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
     if diagnose:

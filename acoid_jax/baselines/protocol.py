@@ -24,6 +24,7 @@ import numpy as np
 
 from acoid_jax import metrics, sharing
 from acoid_jax.baselines.common import swap
+from acoid_jax.batching import padded_chunks
 from acoid_jax.graph import Pair, correspondence, same_object
 from acoid_jax.matching import Match, choose_threshold
 
@@ -168,11 +169,14 @@ def n_traces() -> int:
     return _TRACES[0]
 
 
-def _chunks(pairs: Pair, n: int, batch: int):
-    for start in range(0, n, batch):
-        idx = np.minimum(np.arange(start, start + batch), n - 1)
-        weight = np.arange(start, start + batch) < n
-        yield jax.tree_util.tree_map(lambda a, i=idx: a[i], pairs), weight
+def _take(tree, index: np.ndarray):
+    return jax.tree_util.tree_map(lambda a: a[index], tree)
+
+
+def _chunks(pairs, n: int, batch: int):
+    """(the pytree's rows of a `batching.padded_chunks` chunk, its real mask [batch])."""
+    for c in padded_chunks(n, batch):
+        yield _take(pairs, c.index), c.real
 
 
 def _tau(tau) -> jax.Array:
@@ -190,10 +194,9 @@ def choose_tau(
     n = int(pairs.ego.mask.shape[0])
     keys = jax.random.split(jax.random.key(seed), n)
     probs, correct, n_gt = [], [], 0
-    for (chunk, weight), start in zip(_chunks(pairs, n, batch), range(0, n, batch), strict=True):
-        k = keys[np.minimum(np.arange(start, start + batch), n - 1)]
-        p, c, g = fn(params, chunk, k, b, _tau(0.0))
-        w = jnp.asarray(weight)
+    for chunk in padded_chunks(n, batch):
+        p, c, g = fn(params, _take(pairs, chunk.index), keys[chunk.index], b, _tau(0.0))
+        w = jnp.asarray(chunk.real)
         probs.append(jnp.where(w[:, None, None], p, 0.0))
         correct.append(c & w[:, None, None])
         n_gt += int(jnp.sum(jnp.where(w, g, 0)))
@@ -224,12 +227,11 @@ def evaluate(
     n = int(pairs.ego.mask.shape[0])
     keys = jax.random.split(jax.random.key(seed), n)
     parts = []
-    for (chunk, weight), start in zip(_chunks(pairs, n, batch), range(0, n, batch), strict=True):
-        idx = np.minimum(np.arange(start, start + batch), n - 1)
+    for chunk in padded_chunks(n, batch):
         if sent is not None:
-            x = jax.tree_util.tree_map(lambda a, i=idx: a[i], sent)
-        counts = fn(params, chunk, keys[idx], x, t)
-        keep = int(weight.sum())
+            x = _take(sent, chunk.index)
+        counts = fn(params, _take(pairs, chunk.index), keys[chunk.index], x, t)
+        keep = int(chunk.real.sum())
         parts.append(jax.tree_util.tree_map(lambda a, m=keep: a[:m], counts))
     counts = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
     return metrics.summarize(counts), counts
@@ -242,9 +244,8 @@ def node_accuracy(module, params, cfg, pairs: Pair, *, seed: int = 0, batch: int
     n = int(pairs.ego.mask.shape[0])
     keys = jax.random.split(jax.random.key(seed), n)
     hits = count = 0.0
-    for (chunk, weight), start in zip(_chunks(pairs, n, batch), range(0, n, batch), strict=True):
-        idx = np.minimum(np.arange(start, start + batch), n - 1)
-        h, c = fn(params, chunk, keys[idx], jnp.zeros(()), _tau(0.0))
-        hits += float(jnp.sum(jnp.where(weight, h, 0.0)))
-        count += float(jnp.sum(jnp.where(weight, c, 0.0)))
+    for chunk in padded_chunks(n, batch):
+        h, c = fn(params, _take(pairs, chunk.index), keys[chunk.index], jnp.zeros(()), _tau(0.0))
+        hits += float(jnp.sum(jnp.where(chunk.real, h, 0.0)))
+        count += float(jnp.sum(jnp.where(chunk.real, c, 0.0)))
     return hits / max(count, 1.0)
