@@ -9,7 +9,6 @@ one fixed size (the last one padded), so a split of any length compiles once.
 
 from __future__ import annotations
 
-import collections
 import functools
 
 import jax
@@ -17,11 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import data as data_lib
-from acoid_jax import model
+from acoid_jax import model, tracing
 from acoid_jax.batching import padded_chunks
 from acoid_jax.sharing import Embeddings, PairEmbeddings
-
-_TRACES: collections.Counter = collections.Counter()
 
 
 @functools.lru_cache(maxsize=8)
@@ -35,7 +32,7 @@ def _embed_program(model_cfg):
         return Embeddings(m=m[-1], mask=mask, z=z, obj=obj)
 
     def run(params, ego, col):
-        _TRACES[model_cfg] += 1  # Python side effect: counts traces, not calls
+        tracing.count(("embed", model_cfg))
         f = jax.vmap(side, in_axes=(None, 0))
         return PairEmbeddings(ego=f(params, ego), col=f(params, col))
 
@@ -44,7 +41,7 @@ def _embed_program(model_cfg):
 
 def embed_traces(model_cfg) -> int:
     """How often `embed_split`'s program for `model_cfg` was traced (tests: compiled once)."""
-    return _TRACES[model_cfg]
+    return tracing.traces(("embed", model_cfg))
 
 
 def _check_feat_dim(params, data: data_lib.PairData, what: str = "the data") -> None:

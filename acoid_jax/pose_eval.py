@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import data as data_lib
+from acoid_jax import tracing
 from acoid_jax.fusion import FusionQuality, fuse, fusion_quality
 from acoid_jax.matching import match
 from acoid_jax.pose import (
@@ -200,15 +201,12 @@ def pose_embeddings(
     return jax.lax.map(per_pair, (pairs, inputs, keys), batch_size=pair_batch)
 
 
-_TRACES = [0]
-
-
 @functools.lru_cache(maxsize=32)
 def _program(policy: str, k_max, lam: float, options: PoseOptions, pair_batch, match_items):
     kw = dict(match_items)
 
     def run(pairs, inputs, budgets, key, tau):
-        _TRACES[0] += 1  # Python side effect: once per trace, not per call
+        tracing.count(("pose", policy, options))
         return pose_embeddings(
             pairs,
             inputs,
@@ -228,7 +226,7 @@ def _program(policy: str, k_max, lam: float, options: PoseOptions, pair_batch, m
 
 def n_traces() -> int:
     """How often a pose program was traced, all option sets together (tests)."""
-    return _TRACES[0]
+    return tracing.total("pose")
 
 
 # --------------------------------------------------------------------------- host

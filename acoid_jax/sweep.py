@@ -26,6 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from acoid_jax import tracing
 from acoid_jax.graph import same_object
 from acoid_jax.matching import Match, ThresholdChoice, choose_threshold, coid
 from acoid_jax.metrics import (
@@ -166,14 +167,14 @@ def sweep_embeddings(
 def make_sweep_fn(rounds: int, policy: str, **kw):
     """`jit(sweep_embeddings)` with static rounds/policy/options: fn(pairs, budgets, key,
     tau) -> SweepResult. `fn.n_traces()` counts how often it was traced (one per shape)."""
-    traces = [0]
+    name = ("sweep", object())  # this function's own counter
 
     def run(pairs, budgets, key, tau):
-        traces[0] += 1  # Python side effect: runs once per trace, not per call
+        tracing.count(name)
         return sweep_embeddings(pairs, budgets, rounds, policy, key, tau, **kw)
 
     fn = jax.jit(run)
-    fn.n_traces = lambda: traces[0]
+    fn.n_traces = lambda: tracing.traces(name)
     return fn
 
 

@@ -21,3 +21,18 @@ def test_chunks_cover_every_pair_once_with_a_fixed_shape(n, batch):
 def test_bad_sizes_are_refused(n, batch):
     with pytest.raises(ValueError, match="need n >= 1"):
         list(padded_chunks(n, batch))
+
+
+def test_trace_counters_count_traces_not_calls():
+    import jax
+    import jax.numpy as jnp
+
+    from acoid_jax import tracing
+
+    key = ("test-program", object())
+    f = jax.jit(lambda x: (tracing.count(key), x + 1)[1])
+    for _ in range(3):
+        f(jnp.ones(3))
+    assert tracing.traces(key) == 1
+    f(jnp.ones(4))  # a new shape: one more trace
+    assert tracing.traces(key) == 2 and tracing.total("test-program") >= 2

@@ -28,7 +28,9 @@ CEILING = 400  # no module outside sim/ is longer (was 565 until session 5); onl
 # imports nothing of the package at import time). Commands: imported by no module.
 CORE = {
     f"{ROOT}.{m}"
-    for m in ("graph nn model losses optim sharing matching metrics pose fusion sweep".split())
+    for m in (
+        "graph nn model losses optim sharing matching metrics pose fusion sweep tracing".split()
+    )
 }
 COMMANDS = {f"{ROOT}.{m}" for m in ("simulate", "dataset", "_sweep_cli")}
 

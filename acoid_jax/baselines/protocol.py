@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acoid_jax import metrics, sharing
+from acoid_jax import metrics, sharing, tracing
 from acoid_jax.baselines.common import swap
 from acoid_jax.batching import padded_chunks
 from acoid_jax.graph import Pair, correspondence, same_object
@@ -106,7 +106,6 @@ def node_hits(module, params, cfg, pair: Pair, key: jax.Array) -> tuple[jax.Arra
     return jnp.sum(hit & query, dtype=jnp.float32), jnp.sum(query, dtype=jnp.float32)
 
 
-_TRACES = [0]
 _PROGRAMS: dict = {}
 
 
@@ -157,7 +156,7 @@ def _program(kind: str, module, cfg, k_max: int) -> Callable:
         x_axis = 0 if kind == "given" else None
 
         def run(params, pairs, keys, x, tau):
-            _TRACES[0] += 1  # Python side effect: once per trace, not per call
+            tracing.count(("protocol", kind))
             return jax.vmap(one, in_axes=(None, 0, 0, x_axis, None))(params, pairs, keys, x, tau)
 
         _PROGRAMS[key] = (jax.jit(run), module, cfg)  # module, cfg: pinned for their ids
@@ -166,7 +165,7 @@ def _program(kind: str, module, cfg, k_max: int) -> Callable:
 
 def n_traces() -> int:
     """How often a protocol program was traced, all programs together (tests)."""
-    return _TRACES[0]
+    return tracing.total("protocol")
 
 
 def _take(tree, index: np.ndarray):
