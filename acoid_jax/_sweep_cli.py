@@ -36,13 +36,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acoid_jax import cli
+from acoid_jax import cli, pipeline
 from acoid_jax import config as config_lib
 from acoid_jax import evaluate as eval_lib
 from acoid_jax.cli import UserError, enable_compile_cache, entry
 from acoid_jax.metrics import DIRECTIONS
 from acoid_jax.sharing import PairEmbeddings, budgets_from_bandwidth, synthetic_bandwidth
-from acoid_jax.sweep import SweepResult, make_sweep_fn, make_trace_fn
+from acoid_jax.sweep import make_trace_fn
 from acoid_jax.sweep_inputs import load_embeddings, parse_budgets, parse_policies
 
 DEFAULT_TAU = eval_lib.DEFAULT_TAU
@@ -120,9 +120,8 @@ def _load_trace(spec: str, n_frames: int, seed: int) -> np.ndarray:
     return bps[:n_frames]
 
 
-def _metric_rows(policy, res: SweepResult):
-    m = jax.tree.map(np.asarray, res.metrics)
-    budgets = np.asarray(res.budgets)
+def _metric_rows(s: pipeline.Score):
+    policy, m, budgets = s.policy, s.metrics, s.budgets  # fields [K, R, 3], budgets [K, R]
     num = eval_lib.json_number
     for bi in range(budgets.shape[0]):
         for r in range(budgets.shape[1]):
@@ -152,13 +151,25 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
 def _run_sweep(args, inp: dict, out: Path) -> int:
     budgets = parse_budgets(args.budgets)
-    key = jax.random.key(args.seed)
+    grid = pipeline.budget_grid(budgets, args.rounds)  # [K, R]
+    emb = pipeline.Embedded("sweep", {"eval": inp["pairs"]})
+    tau = pipeline.Tau(float(inp["tau"]), inp["info"]["tau_source"], None)
     rows, f1 = [], []
     for pol in inp["policies"]:
-        fn = make_sweep_fn(args.rounds, pol, pair_batch=args.pair_batch, **inp["kw"])
-        res = fn(inp["pairs"], jnp.asarray(budgets, jnp.int32), key, jnp.float32(inp["tau"]))
-        rows.extend(_metric_rows(pol, res))
-        f1.append(np.asarray(res.metrics.f1[..., 2]))
+        s = pipeline.score(
+            emb,
+            inp["cfg"],
+            policy=pol,
+            grid=grid,
+            split="eval",
+            seed=args.seed,
+            tau=tau,
+            dustbin=args.dustbin,
+            pair_batch=args.pair_batch,
+            diagnose=False,
+        )
+        rows.extend(_metric_rows(s))
+        f1.append(s.metrics.f1[..., 2])
     _write_csv(out / "sweep.csv", rows)
     (out / "sweep.json").write_text(json.dumps(dict(config=_cfg(args, inp), rows=rows), indent=1))
     print(f"wrote {out / 'sweep.csv'} ({len(rows)} rows)")
@@ -229,23 +240,22 @@ def _try_plot(name, *a) -> None:
         print(f"note: {e}", file=sys.stderr)
 
 
-def _choose(val: PairEmbeddings, budgets, policy: str, seed: int, kw: dict, src: str):
-    ch = eval_lib.choose_tau(val, budgets, policy, seed=seed, **kw)
-    print(
-        f"tau chosen on {src}: {float(ch.tau):.3f} (F1 {float(ch.f1):.3f} at budgets "
-        f"{np.asarray(budgets).tolist()}, policy {policy})"
+def _choose(cfg, val: PairEmbeddings, seed: int, dustbin: float, src: str) -> float:
+    """τ on `val` at the config's operating point, as `pipeline` chooses every τ."""
+    tau = pipeline.choose_tau(
+        pipeline.Embedded("sweep", {src: val}), cfg, val=src, seed=seed, dustbin=dustbin
     )
-    return float(ch.tau)
+    print(
+        f"tau chosen on {src}: {tau.value:.3f} (F1 {tau.f1:.3f} at budgets "
+        f"{pipeline.operating_point(cfg).tolist()}, policy {cfg.sharing.policy})"
+    )
+    return tau.value
 
 
 def _sweep_options(cfg: config_lib.Config, dustbin: float) -> dict:
     """Keyword options of `make_sweep_fn` / `choose_tau` from the config."""
     match = eval_lib.match_options(cfg.eval.matcher, cfg.eval.scale, dustbin)
     return dict(k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, **match)
-
-
-def _operating_point(cfg: config_lib.Config) -> list[int]:
-    return [cfg.sharing.budget] * cfg.sharing.rounds
 
 
 def _embedding_inputs(args, rest) -> dict:
@@ -259,8 +269,8 @@ def _embedding_inputs(args, rest) -> dict:
     inp["kw"] = _sweep_options(cfg, args.dustbin)
     inp["info"] = dict(tau_source="config" if tau is not None else "default")
     if tau is None and args.val_embeddings:
-        inp.update(val=load_embeddings(args.val_embeddings), point=_operating_point(cfg))
-        inp["val_policy"], inp["info"]["tau_source"] = cfg.sharing.policy, "val-embeddings"
+        inp["val"] = load_embeddings(args.val_embeddings)
+        inp["info"]["tau_source"] = "val-embeddings"
     if inp["tau"] is None and inp["val"] is None:
         inp["tau"] = DEFAULT_TAU
     return inp
@@ -287,9 +297,6 @@ def _checkpoint_inputs(args, rest) -> dict:
         val=splits.get("val") if tau is None else None,
         tau=tau,
         kw=_sweep_options(cfg, args.dustbin),
-        # τ at the config's operating point and policy, as `evaluate` does
-        point=_operating_point(cfg),
-        val_policy=cfg.sharing.policy,
         info=dict(
             tau_source="config" if tau is not None else "val",
             split_used=split,
@@ -330,7 +337,7 @@ def load_inputs(args, rest: Sequence[str] = ()) -> dict:
             inp["val"] = embed(inp["val"])
     if inp["tau"] is None:
         src = inp["info"]["tau_source"]
-        inp["tau"] = _choose(inp["val"], inp["point"], inp["val_policy"], args.seed, inp["kw"], src)
+        inp["tau"] = _choose(inp["cfg"], inp["val"], args.seed, args.dustbin, src)
     return inp
 
 

@@ -4,8 +4,10 @@
   split, the τ used (chosen on the validation split unless configured), diagnostics, the
   learning-free references scored by the same protocol, and a Markdown `table`;
 * `report_from_pairs(cfg, pairs)`: the same from embeddings already computed;
-* `choose_tau`, `evaluate_pairs`: the two jitted steps under them (`sweep.py`'s programs,
-  cached per option set so every call with the same shapes reuses one compilation);
+* `choose_tau`, `sweep_metrics` (with `evaluate_pairs`, its JSON form): the two jitted
+  steps under them (`sweep.py`'s programs, cached per option set so every call with the
+  same shapes reuses one compilation), which `acoid_jax.pipeline` scores every
+  embedding method with;
 * `match_options`, `round_budgets`: the matcher options and the per-round budgets of an
   operating point, as every command spells them.
 
@@ -29,7 +31,7 @@ from acoid_jax import data as data_lib
 from acoid_jax import diagnostics
 from acoid_jax.embedding import embed_split
 from acoid_jax.matching import ThresholdChoice
-from acoid_jax.metrics import DIRECTIONS
+from acoid_jax.metrics import DIRECTIONS, Metrics
 from acoid_jax.report_tables import comparison_table, table
 from acoid_jax.sharing import LAMBDA, POLICIES, PairEmbeddings, budgets_from_list
 from acoid_jax.sweep import make_sweep_fn, validation_threshold
@@ -64,8 +66,11 @@ def json_number(x) -> float | None:
 
 
 @functools.lru_cache(maxsize=32)
-def _sweep_program(rounds: int, policy: str, k_max, lam: float, match_items: tuple):
-    return make_sweep_fn(rounds, policy, k_max=k_max, lam=lam, **dict(match_items))
+def _sweep_program(
+    rounds: int, policy: str, k_max, lam: float, match_items: tuple, pair_batch: int | None = None
+):
+    kw = dict(match_items)
+    return make_sweep_fn(rounds, policy, k_max=k_max, lam=lam, pair_batch=pair_batch, **kw)
 
 
 @functools.lru_cache(maxsize=16)
@@ -95,6 +100,28 @@ def choose_tau(
     return fn(val_pairs, jnp.asarray(budgets, jnp.int32), jax.random.key(seed + 1))
 
 
+def sweep_metrics(
+    pairs: PairEmbeddings,
+    budgets,
+    policy: str,
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int | None = None,
+    lam: float = LAMBDA,
+    pair_batch: int | None = None,
+    **match_kw,
+) -> Metrics:
+    """`sweep.sweep_embeddings` jitted (cached per option set) at every row of `budgets
+    [K, R]`: Metrics as NumPy, fields [K, R, 3] after 1..R rounds (bytes_per_pair [K, R]);
+    the random policies' key is `key(seed)`."""
+    b = jnp.asarray(budgets, jnp.int32)
+    items = tuple(sorted(match_kw.items()))
+    fn = _sweep_program(int(b.shape[1]), policy, k_max, float(lam), items, pair_batch)
+    res = fn(pairs, b, jax.random.key(seed), jnp.float32(tau))
+    return jax.tree.map(np.asarray, res.metrics)
+
+
 def evaluate_pairs(
     pairs: PairEmbeddings,
     budgets,
@@ -115,11 +142,8 @@ def evaluate_pairs(
     b = jnp.asarray(budgets, jnp.int32)
     out = {}
     for pol in policies:
-        fn = _sweep_program(
-            int(b.shape[0]), pol, k_max, float(lam), tuple(sorted(match_kw.items()))
-        )
-        res = fn(pairs, b[None], jax.random.key(seed), jnp.float32(tau))
-        m = jax.tree.map(lambda x: np.asarray(x)[0], res.metrics)  # [R, 3]
+        m = sweep_metrics(pairs, b[None], pol, tau, seed=seed, k_max=k_max, lam=lam, **match_kw)
+        m = jax.tree.map(lambda x: x[0], m)  # [R, 3]
         entry: dict[str, Any] = {
             d: {f: json_number(getattr(m, f)[-1, i]) for f in FIELDS}
             for i, d in enumerate(DIRECTIONS)

@@ -1,239 +1,199 @@
-"""What the experiment scripts share: scenario datasets, training, scoring every method.
+"""What the experiment scripts share: their flags, the config of a scenario, CSV output.
 
-Every script is a thin loop over these functions; results go to experiments/results/.
-Thresholds are always chosen on the validation runs; the test runs are only scored.
+Every script is a thin loop over `acoid_jax.pipeline` (splits, fitting, scoring with τ
+chosen on the validation runs; the test runs are only scored); results go to
+experiments/results/ unless `--out` says otherwise.
+
+The sizes of an experiment are config values. `SIZES` are the defaults of every script
+(issue 6's budget: the full Table I, 4 scenarios x 5 methods x 3 seeds, within 2 h on a
+2-core CPU: 30-s runs, 300 steps for every method, width 64, 2 layers), `QUICK` those of
+`--quick`; on top of them come `--config FILE`, `--section.key value` overrides and the
+shorthand flags (`--steps` = `--train.steps`, ...). The paper's sizes stay reachable
+(e.g. --seconds 300 --train-runs 8 --steps 20000 --width 128 --layers 3 --in-proj 256).
+Three knobs are the experiments' own, not config values: `--train-runs` (simulation runs
+for training; +1 validation, +1 test run) and the baselines' `--baseline-steps` /
+`--baseline-lr` (default: the preset's train.steps / train.lr, whatever --steps says).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
+import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
-from acoid_jax import cli, evaluate, train
+from acoid_jax import cli, pipeline
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
+from acoid_jax.baselines import protocol
 from acoid_jax.graph import Pair
 
-cli.enable_compile_cache()
 RESULTS = Path(__file__).resolve().parent / "results"
 METHODS = ("ours", "ours_ne", "gcn_gm", "dgmc", "bdgm")
-METRICS = ("precision", "recall", "f1", "bis")
+METRICS = pipeline.METRICS
+REFERENCE_METHODS = ("ref_appearance", "ref_appearance_mean")  # learning-free rows
+DIAGNOSTICS = ("node_acc", "retrieval_auc")
+BASELINE_DIAGNOSTICS = ("val_node_acc",)  # a baseline's node accuracy on validation too
+
+# The presets, as config values on the library defaults.
+SIZES = {
+    "sim.seconds": 30.0,  # simulated seconds per run
+    "train.steps": 300,  # our model's training steps
+    "train.batch": 16,  # every method's pairs per step
+    "model.width": 64,  # (paper: 128)
+    "model.layers": 2,  # (paper: 3)
+    "model.in_proj": 64,  # (paper: 256)
+    "train.lr": 1e-3,
+    "data.window": 5,
+}
+QUICK = SIZES | {
+    "sim.seconds": 10.0,
+    "train.steps": 20,
+    "train.batch": 8,
+    "model.width": 32,
+    "model.layers": 1,
+    "model.in_proj": 32,
+}
+TRAIN_RUNS = {False: 2, True: 1}  # by --quick
+# Shorthand flags for preset values: --seconds = --sim.seconds, --steps = --train.steps, ...
+SHORTHANDS = {key.partition(".")[2]: key for key in SIZES}
 
 
-@dataclasses.dataclass(frozen=True)
-class Sizes:
-    """Compute knobs of one experiment.
-
-    The defaults are what fits issue 6's budget (the full Table I, 4 scenarios x 5
-    methods x 3 seeds, within 2 h on a 2-core CPU): 30-s runs, 2 training runs, 300
-    steps for every method, width 64, 2 layers. The paper's sizes stay reachable by
-    flags (e.g. --seconds 300 --train-runs 8 --steps 20000 --width 128 --layers 3
-    --in-proj 256).
-    """
-
-    seconds: float = 30.0  # simulated seconds per run
-    train_runs: int = 2  # simulation runs (seeds) for training; +1 val, +1 test
-    steps: int = 300  # our model's training steps
-    baseline_steps: int = 300  # every baseline's training steps (the same budget)
-    batch: int = 16
-    width: int = 64  # our model's width (paper: 128)
-    layers: int = 2  # (paper: 3)
-    in_proj: int = 64  # (paper: 256)
-    lr: float = 1e-3
-    baseline_lr: float = 1e-3
-    window: int = 5
-
-
-QUICK = Sizes(
-    seconds=10.0, train_runs=1, steps=20, baseline_steps=20, batch=8, width=32, layers=1, in_proj=32
-)
+def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(the script's own arguments, the `--section.key value` overrides) of argv."""
+    own, overrides, i = [], [], 0
+    while i < len(argv):
+        arg = argv[i]
+        name = arg[2:].partition("=")[0]
+        if arg.startswith("--") and "." in name:
+            take = 1 if "=" in arg else 2
+            overrides += argv[i : i + take]
+            i += take
+        else:
+            own.append(arg)
+            i += 1
+    return own, overrides
 
 
 def experiment_parser(doc: str) -> argparse.ArgumentParser:
-    """The flags every experiment script shares: --quick, --work, --out, and one flag
-    per Sizes field (--seconds, --train-runs, --steps, ...; None = the default)."""
-    p = argparse.ArgumentParser(description=doc.split("\n")[0])
+    """The flags every experiment script shares: --config (and --section.key overrides),
+    --quick, --work, --out, --train-runs, --baseline-steps, --baseline-lr, and one
+    shorthand per preset value (--seconds, --steps, --batch, --width, --layers,
+    --in-proj, --lr, --window; None = the preset's)."""
+    p = cli.parser(None, doc.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
     p.add_argument("--work", default="data/experiments", help="logs, datasets and runs")
     p.add_argument("--out", default=str(RESULTS), help="results folder")
-    for f in dataclasses.fields(Sizes):
-        p.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type={"int": int, "float": float}[str(f.type)],
-            default=None,
-            help=f"override Sizes.{f.name}",
-        )
+    p.add_argument("--train-runs", type=int, help="training runs (default 2; quick 1)")
+    p.add_argument("--baseline-steps", type=int, help="baselines' steps (default: the preset's)")
+    p.add_argument("--baseline-lr", type=float, help="baselines' lr (default: the preset's)")
+    for flag, key in SHORTHANDS.items():
+        kind = type(SIZES[key])
+        p.add_argument(f"--{flag.replace('_', '-')}", type=kind, help=f"= --{key}")
     return p
 
 
-def sizes_from(args) -> Sizes:
-    """Sizes (QUICK with --quick) with the size flags given on the command line applied."""
-    base = QUICK if args.quick else Sizes()
-    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(Sizes)}
-    kw = {k: type(getattr(base, k))(v) for k, v in kw.items() if v is not None}
-    return dataclasses.replace(base, **kw)
+def parse(p: argparse.ArgumentParser, argv: Sequence[str] | None):
+    """The script's flags parsed; `args.overrides`: every `--section.key value` of argv
+    and the shorthands given, as overrides for `scenario_config`."""
+    own, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
+    args = p.parse_args(own)
+    for flag, key in SHORTHANDS.items():
+        if getattr(args, flag) is not None:
+            overrides += [f"--{key}", str(getattr(args, flag))]
+    args.overrides = overrides
+    return args
+
+
+def preset(args) -> dict:
+    return QUICK if args.quick else SIZES
 
 
 def scenario_config(
-    scenario: str, sizes: Sizes, *, logs: Path, cache: Path, extra: list[str] | None = None
+    scenario: str, args, *, logs: Path, cache: Path, extra: Sequence[str] = ()
 ) -> config_lib.Config:
-    """The Config of one scenario: runs 0..n-1 train, n val, n+1 test."""
-    n = sizes.train_runs
-    seeds = ",".join(str(s) for s in range(n))
-    return config_lib.apply_overrides(
-        config_lib.Config(),
-        [
-            "--sim.scenario",
-            scenario,
-            "--sim.seconds",
-            str(sizes.seconds),
-            "--sim.logs",
-            str(logs),
-            "--data.cache",
-            str(cache),
-            "--data.train_seeds",
-            seeds,
-            "--data.val_seeds",
-            str(n),
-            "--data.test_seeds",
-            str(n + 1),
-            "--data.window",
-            str(sizes.window),
-            "--model.width",
-            str(sizes.width),
-            "--model.layers",
-            str(sizes.layers),
-            "--model.in_proj",
-            str(sizes.in_proj),
-            "--train.steps",
-            str(sizes.steps),
-            "--train.batch",
-            str(sizes.batch),
-            "--train.lr",
-            str(sizes.lr),
-            "--train.eval_every",
-            str(max(sizes.steps, 1)),
-            "--train.checkpoint_every",
-            str(max(sizes.steps, 1)),
-            *(extra or []),
-        ],
-    )
+    """The Config of one scenario: the preset, the runs (0..n-1 train, n val, n+1 test),
+    the work folders; train.eval_every and train.checkpoint_every = train.steps (one
+    evaluation and one checkpoint, at the end); then --config FILE, the overrides and
+    the shorthands; then `extra` (the script's own settings)."""
+    n = args.train_runs or TRAIN_RUNS[bool(args.quick)]
+    base = [f"--{k}={v}" for k, v in preset(args).items()]
+    base += ["--sim.scenario", scenario, "--sim.logs", str(logs), "--data.cache", str(cache)]
+    base += ["--data.train_seeds", ",".join(str(s) for s in range(n))]
+    base += ["--data.val_seeds", str(n), "--data.test_seeds", str(n + 1)]
+    cfg = config_lib.apply_overrides(config_lib.Config(), base)
+
+    def user(c):
+        return config_lib.resolve(args.config, list(args.overrides), c)
+
+    steps = str(max(user(cfg).train.steps, 1))
+    once = ["--train.eval_every", steps, "--train.checkpoint_every", steps]
+    cfg = user(config_lib.apply_overrides(cfg, once))
+    return config_lib.apply_overrides(cfg, list(extra))
 
 
-def dataset(cfg: config_lib.Config, log=print) -> tuple[dict, dict]:
-    """({split: PairData}, manifest), simulating and building as needed."""
-    _, manifest, splits = train.load_dataset(cfg, None, log=log)
-    return splits, manifest
-
-
-def as_pair(d: data_lib.PairData) -> Pair:
-    return Pair(d.ego, d.collab)
-
-
-def _row(m: dict, direction: str = "col_to_ego") -> dict:
-    """P, R, BIS in the paper's direction (collaborator -> ego) and F1."""
-    d = m[direction]
-    return {k: (float("nan") if d[k] is None else float(d[k])) for k in METRICS}
-
-
-REFERENCE_METHODS = ("ref_appearance", "ref_appearance_mean")  # learning-free rows
-DIAGNOSTICS = ("node_acc", "retrieval_auc")
-
-
-def run_ours(cfg, splits, out: Path, seed: int, *, log=print) -> dict[str, dict]:
-    """Train our model with `seed`; {"ours": row, "ours_ne": row, "ref_appearance": row,
-    "ref_appearance_mean": row} on the test split. Every row has P, R, F1, BIS, tau and the
-    budget-free diagnostics (node accuracy, retrieval AUC) of its embeddings; the
-    references (raw appearance, its temporal mean) use the policy "ours" and their own tau
-    chosen on the validation split, and do not depend on the seed."""
-    cfg = config_lib.apply_overrides(cfg, ["--train.seed", str(seed)])
-    t0 = time.perf_counter()
-    res = train.train(cfg, splits["train"], splits.get("val"), out, quiet=True)
-    rep = evaluate.report(cfg, res.params, splits, policies=("ours", "ours_ne"), seed=seed)
-    log(
-        f"    ours (seed {seed}): {res.step} steps in {time.perf_counter() - t0:.0f} s, "
-        f"tau={rep['tau']:.3f}, node acc {rep['diagnostics']['node_acc']:.3f}, "
-        f"retrieval AUC {rep['diagnostics']['retrieval_auc']:.3f}"
-    )
-    rows = {
-        p: _row(rep["policies"][p]) | {"tau": rep["tau"]} | rep["diagnostics"]
-        for p in ("ours", "ours_ne")
+def fit_options(args) -> dict:
+    """The baselines' steps and lr (`pipeline.fit`): the flags, else the preset's."""
+    p = preset(args)
+    steps, lr = args.baseline_steps, args.baseline_lr
+    return {
+        "steps": p["train.steps"] if steps is None else steps,
+        "lr": p["train.lr"] if lr is None else lr,
     }
-    for kind, entry in rep["references"].items():
-        row = _row(entry["policies"][cfg.sharing.policy]) | {"tau": entry["tau"]}
-        rows[f"ref_{kind}"] = row | entry["diagnostics"]
+
+
+def describe(cfg: config_lib.Config, args) -> str:
+    """The sizes a run used, for logs and notes."""
+    d = config_lib.to_dict(cfg)
+    vals = [f"{k}={d[k.split('.')[0]][k.split('.')[1]]}" for k in SIZES]
+    fit = fit_options(args)
+    runs = len(cfg.data.train_seeds)
+    return ", ".join(
+        [*vals, f"train runs={runs}", f"baseline steps={fit['steps']}, lr={fit['lr']}"]
+    )
+
+
+def ours_rows(
+    cfg, splits, out: Path, seed: int, *, policies=("ours", "ours_ne"), references=True, log=print
+) -> dict[str, dict]:
+    """Train ours with `seed`, score the test split: {policy: row} for `policies` (one τ,
+    chosen on validation with sharing.policy) and, with `references`, {"ref_appearance":
+    row, "ref_appearance_mean": row} (their own τ, the policy sharing.policy). Every row
+    has P, R, F1, BIS, tau and the budget-free diagnostics (node accuracy, retrieval AUC)."""
+    t0 = time.perf_counter()
+    ours = pipeline.fit("ours", cfg, splits, seed=seed, out=out)
+    emb = pipeline.embed(ours, cfg, splits, ["val", "test"])
+    tau = pipeline.choose_tau(emb, cfg, seed=seed)
+    scores = [pipeline.score(emb, cfg, policy=p, seed=seed, tau=tau) for p in policies]
+    rows = {p: s.row() for p, s in zip(policies, scores, strict=True)}
+    diag = scores[0].diagnostics
+    log(
+        f"    ours (seed {seed}): {cfg.train.steps} steps in {time.perf_counter() - t0:.0f} s, "
+        f"tau={tau.value:.3f}, node acc {diag['node_acc']:.3f}, "
+        f"retrieval AUC {diag['retrieval_auc']:.3f}"
+    )
+    if references:
+        for kind in ("appearance", "appearance_mean"):
+            ref = pipeline.Reference(kind)
+            rows[ref.name] = pipeline.score(ref, cfg, splits, seed=seed).row()
     return rows
 
 
-class FittedBaseline(NamedTuple):
-    module: object
-    cfg: object
-    params: object
-    tau: float  # chosen on the validation split (random query nodes)
-
-
-def fit_baseline(name: str, cfg, splits, seed: int, sizes: Sizes) -> FittedBaseline:
-    """Train baseline `name` with `seed` and choose its τ on the validation split at the
-    configured operating point (k per round × R rounds, random query nodes)."""
-    from acoid_jax.baselines import BASELINES, protocol
-    from acoid_jax.baselines.common import fit
-
-    module = BASELINES[name]
-    bcfg = module.Config()
-    fitted = fit(
-        module,
-        bcfg,
-        splits["train"],
-        steps=sizes.baseline_steps,
-        batch=sizes.batch,
-        lr=sizes.baseline_lr,
-        seed=seed,
-    )
-    tau = protocol.choose_tau(
-        module,
-        fitted.params,
-        bcfg,
-        as_pair(splits["val"]),
-        paper_budgets(cfg),
-        seed=seed + 1,
-        k_max=cfg.sharing.k_max,
-    )
-    return FittedBaseline(module, bcfg, fitted.params, tau)
-
-
-def paper_budgets(cfg) -> np.ndarray:
-    """`[R]` budgets of the configured operating point (the paper: 4 nodes × 3 rounds)."""
-    return evaluate.round_budgets(cfg.sharing.budget, cfg.sharing.rounds, cfg.sharing.k_max)
-
-
-def run_baseline(name: str, cfg, splits, seed: int, sizes: Sizes, *, log=print) -> dict:
-    """Train a baseline with `seed`, choose tau on val, score the test split."""
-    from acoid_jax.baselines import protocol
-
+def baseline_row(name: str, cfg, splits, seed: int, args, *, log=print) -> dict:
+    """Train baseline `name` with `seed`, choose τ on val, score the test split; the row
+    has P, R, F1, BIS, tau and the node accuracy of the test and (val_node_acc) the
+    validation split."""
     t0 = time.perf_counter()
-    b = fit_baseline(name, cfg, splits, seed, sizes)
-    met, _ = protocol.evaluate(
-        b.module,
-        b.params,
-        b.cfg,
-        as_pair(splits["test"]),
-        paper_budgets(cfg),
-        b.tau,
-        seed=seed,
-        k_max=cfg.sharing.k_max,
-    )
-    last = {k: np.asarray(getattr(met, k))[-1] for k in METRICS}  # after the last round
-    row = {k: float(v[0]) for k, v in last.items()} | {"tau": b.tau}
-    # node accuracy (no budget), as ours and the references report it (issue 17)
-    row["node_acc"] = protocol.node_accuracy(b.module, b.params, b.cfg, as_pair(splits["test"]))
-    row["val_node_acc"] = protocol.node_accuracy(b.module, b.params, b.cfg, as_pair(splits["val"]))
-    log(f"    {name} (seed {seed}): {time.perf_counter() - t0:.0f} s, tau={b.tau:.3f}")
+    fitted = pipeline.fit(name, cfg, splits, seed=seed, **fit_options(args))
+    s = pipeline.score(fitted, cfg, splits, seed=seed)
+    row = s.row()  # with the node accuracy (no budget) ours and the references report
+    val = Pair(splits["val"].ego, splits["val"].collab)
+    row["val_node_acc"] = protocol.node_accuracy(fitted.module, fitted.params, fitted.cfg, val)
+    log(f"    {name} (seed {seed}): {time.perf_counter() - t0:.0f} s, tau={s.tau.value:.3f}")
     return row
 
 

@@ -15,11 +15,9 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C
 
-import _common as C  # noqa: E402
-
-from acoid_jax import evaluate as eval_lib  # noqa: E402
+from acoid_jax import cli, pipeline
 
 
 def parse(argv):
@@ -28,32 +26,28 @@ def parse(argv):
     p.add_argument("--methods", default=",".join(C.METHODS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tag", default=None)
-    return p.parse_args(argv)
+    return C.parse(p, argv)
 
 
 def main(argv=None) -> int:
     args = parse(argv)
-    sizes = C.sizes_from(args)
+    cli.enable_compile_cache()
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = args.tag or Path(args.data).name
-    splits, _ = eval_lib.load_splits(args.data, ("train", "val", "test"))
-    cfg = C.scenario_config("normal-1", sizes, logs=work / "logs", cache=work / "cache")
+    splits = pipeline.splits(None, args.data, ("train", "val", "test"))
+    cfg = C.scenario_config("normal-1", args, logs=work / "logs", cache=work / "cache")
+    sizes = C.describe(cfg, args)
     methods = args.methods.split(",")
     rows, t0 = [], time.perf_counter()
-    if {"ours", "ours_ne"} & set(methods):
-        got = C.run_ours(cfg, splits, work / "runs" / f"at_scale-{tag}", args.seed)
-        names = [m for m in ("ours", "ours_ne") if m in methods] + list(C.REFERENCE_METHODS)
-        rows += [{"method": m, "seed": args.seed, **got[m]} for m in names]
+    ours = [m for m in ("ours", "ours_ne") if m in methods]
+    if ours:
+        got = C.ours_rows(cfg, splits, work / "runs" / f"at_scale-{tag}", args.seed, policies=ours)
+        rows += [{"method": m, "seed": args.seed, **r} for m, r in got.items()]
     for name in [m for m in methods if m not in ("ours", "ours_ne")]:
-        rows.append(
-            {
-                "method": name,
-                "seed": args.seed,
-                **C.run_baseline(name, cfg, splits, args.seed, sizes),
-            }
-        )
-    fields = ["method", "seed", *C.METRICS, "tau", *C.DIAGNOSTICS]
+        row = C.baseline_row(name, cfg, splits, args.seed, args)
+        rows.append({"method": name, "seed": args.seed, **row})
+    fields = ["method", "seed", *C.METRICS, "tau", *C.DIAGNOSTICS, *C.BASELINE_DIAGNOSTICS]
     C.write_csv(out / f"at_scale-{tag}.csv", rows, fields)
     lines = [
         f"# Every method on {args.data} ({splits['train'].size} training pairs)",

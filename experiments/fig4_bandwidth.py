@@ -13,18 +13,13 @@ Writes experiments/results/fig4_bandwidth{,-quick}.{csv,png}.
 from __future__ import annotations
 
 import csv
-import sys
 import time
 from pathlib import Path
 
-import jax
+import _common as C
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _common as C  # noqa: E402
-
-from acoid_jax import evaluate, sweep, train  # noqa: E402
+from acoid_jax import cli, pipeline
 
 
 def main(argv=None) -> int:
@@ -33,61 +28,29 @@ def main(argv=None) -> int:
     p.add_argument("--max-budget", type=int, default=None)
     p.add_argument("--max-rounds", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    sizes = C.sizes_from(args)
+    args = C.parse(p, argv)
+    cli.enable_compile_cache()
     kmax = args.max_budget or (4 if args.quick else 16)
     rmax = args.max_rounds or (3 if args.quick else 8)
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "fig4_bandwidth-quick" if args.quick else "fig4_bandwidth"
     t0 = time.perf_counter()
-    cfg = C.scenario_config(args.scenario, sizes, logs=work / "logs", cache=work / "cache")
-    splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
+    cfg = C.scenario_config(args.scenario, args, logs=work / "logs", cache=work / "cache")
+    splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
     budgets = np.arange(1, kmax + 1)
-    paper_point = evaluate.round_budgets(cfg.sharing.budget, cfg.sharing.rounds, cfg.sharing.k_max)
+    ks = pipeline.budget_grid(budgets, rmax)  # [K, R]: k nodes in each of R rounds
 
-    # ours: one trained model, embeddings computed once, one sweep program
-    res = train.train(
-        cfg,
-        splits["train"],
-        splits.get("val"),
-        work / "runs" / tag / f"ours-s{args.seed}",
-        quiet=True,
-    )
-    match = evaluate.match_options(cfg.eval.matcher, cfg.eval.scale)
-    val = evaluate.embed_split(res.params, cfg.model, splits["val"])
-    tau = float(evaluate.choose_tau(val, paper_point, "ours", k_max=cfg.sharing.k_max, **match).tau)
-    test = evaluate.embed_split(res.params, cfg.model, splits["test"])
-    ours = sweep.sweep_embeddings(
-        test,
-        budgets,
-        rmax,
-        "ours",
-        jax.random.key(args.seed),
-        tau,
-        k_max=cfg.sharing.k_max,
-        **match,
-    )
-    f1_ours = np.asarray(ours.metrics.f1)[..., 0]  # [K, R], collaborator -> ego
-
-    # DGMC: random query nodes under the same budgets
-    from acoid_jax.baselines import protocol
-
-    dgmc = C.fit_baseline("dgmc", cfg, splits, args.seed, sizes)
-    dtau = dgmc.tau
-    f1_dgmc = np.zeros((kmax, rmax))
-    for i, k in enumerate(budgets):
-        met, _ = protocol.evaluate(
-            dgmc.module,
-            dgmc.params,
-            dgmc.cfg,
-            C.as_pair(splits["test"]),
-            np.full(rmax, k, np.int32),
-            dtau,
-            seed=args.seed,
-            k_max=cfg.sharing.k_max,
-        )
-        f1_dgmc[i] = np.asarray(met.f1)[:, 0]
+    # ours: one trained model, one sweep program; DGMC: random query nodes, same budgets.
+    # Each τ is chosen on the validation run at the operating point (k = 4, R = 3).
+    run = work / "runs" / tag / f"ours-s{args.seed}"
+    ours = pipeline.fit("ours", cfg, splits, seed=cfg.train.seed, out=run)
+    ours = pipeline.score(ours, cfg, splits, policy="ours", grid=ks, seed=args.seed)
+    dgmc = pipeline.fit("dgmc", cfg, splits, seed=args.seed, **C.fit_options(args))
+    dgmc = pipeline.score(dgmc, cfg, splits, grid=ks, seed=args.seed)
+    f1_ours = ours.metrics.f1[..., 0]  # [K, R], collaborator -> ego
+    f1_dgmc = dgmc.metrics.f1[..., 0]
+    tau, dtau = ours.tau.value, dgmc.tau.value
 
     with open(out / f"{tag}.csv", "w", newline="") as f:
         w = csv.writer(f)

@@ -13,23 +13,22 @@ validation nodes retrieved the same way). Writes experiments/results/fig5_prepas
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
+import _common as C
 import jax
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from acoid_jax import cli, pipeline, sharing
+from acoid_jax.baselines import protocol
+from acoid_jax.embedding import embed_split
+from acoid_jax.graph import Pair
 
-import _common as C  # noqa: E402
 
-from acoid_jax import evaluate, sharing, train  # noqa: E402
-
-
-def retrieved_sets(params, cfg, split, budgets, seed):
+def retrieved_sets(ours: pipeline.Ours, cfg, split, budgets, seed):
     """Our `ours` policy's held sets after every round, for every pair of `split`."""
-    emb = evaluate.embed_split(params, cfg.model, split)
+    emb = embed_split(ours.params, ours.model, split)
     fn = jax.jit(
         jax.vmap(
             lambda p: sharing.share(
@@ -42,8 +41,6 @@ def retrieved_sets(params, cfg, split, budgets, seed):
 
 def best_tau(module, params, bcfg, pairs, budgets, sent, k_max):
     """τ with the best F1 on validation, over a grid (the sets are given)."""
-    from acoid_jax.baselines import protocol
-
     grid = np.linspace(0.0, 1.0, 41)
     f1 = [
         float(
@@ -60,58 +57,34 @@ def main(argv=None) -> int:
     p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-1")
     p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    sizes = C.sizes_from(args)
+    args = C.parse(p, argv)
+    cli.enable_compile_cache()
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "fig5_prepass-quick" if args.quick else "fig5_prepass"
     t0 = time.perf_counter()
-    cfg = C.scenario_config(args.scenario, sizes, logs=work / "logs", cache=work / "cache")
-    splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
-    budgets = evaluate.round_budgets(cfg.sharing.budget, cfg.sharing.rounds, cfg.sharing.k_max)
+    cfg = C.scenario_config(args.scenario, args, logs=work / "logs", cache=work / "cache")
+    splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
+    budgets = pipeline.operating_point(cfg)
 
-    from acoid_jax.baselines import protocol
-
-    fitted = C.fit_baseline("gcn_gm", cfg, splits, args.seed, sizes)
-    gm, gcfg = fitted.module, fitted.cfg
-    ours = train.train(
-        cfg,
-        splits["train"],
-        splits.get("val"),
-        work / "runs" / tag / f"ours-s{args.seed}",
-        quiet=True,
-    )
+    gm = pipeline.fit("gcn_gm", cfg, splits, seed=args.seed, **C.fit_options(args))
+    run = work / "runs" / tag / f"ours-s{args.seed}"
+    ours = pipeline.fit("ours", cfg, splits, seed=cfg.train.seed, out=run)  # as train.seed says
     rows = []
     for name in ("random", "retrieved"):
-        if name == "random":
-            tau = fitted.tau
+        if name == "random":  # the baselines' protocol
+            s = pipeline.score(gm, cfg, splits, seed=args.seed)
+            tau, met = s.tau.value, s.metrics
+        else:  # the same matcher on the nodes our retrieval sends; its τ on val likewise
+            val_sets = retrieved_sets(ours, cfg, splits["val"], budgets, args.seed)
+            val = Pair(splits["val"].ego, splits["val"].collab)
+            tau = best_tau(gm.module, gm.params, gm.cfg, val, budgets, val_sets, cfg.sharing.k_max)
+            test_sets = retrieved_sets(ours, cfg, splits["test"], budgets, args.seed)
             met, _ = protocol.evaluate(
-                gm,
-                fitted.params,
-                gcfg,
-                C.as_pair(splits["test"]),
-                budgets,
-                tau,
-                seed=args.seed,
-                k_max=cfg.sharing.k_max,
-            )
-        else:
-            val_sets = retrieved_sets(ours.params, cfg, splits["val"], budgets, args.seed)
-            tau = best_tau(
-                gm,
-                fitted.params,
-                gcfg,
-                C.as_pair(splits["val"]),
-                budgets,
-                val_sets,
-                cfg.sharing.k_max,
-            )
-            test_sets = retrieved_sets(ours.params, cfg, splits["test"], budgets, args.seed)
-            met, _ = protocol.evaluate(
-                gm,
-                fitted.params,
-                gcfg,
-                C.as_pair(splits["test"]),
+                gm.module,
+                gm.params,
+                gm.cfg,
+                Pair(splits["test"].ego, splits["test"].collab),
                 budgets,
                 tau,
                 k_max=cfg.sharing.k_max,

@@ -14,16 +14,13 @@ and the temporal-mean reference's values at that T), fig5_temporal{,-quick}-mean
 
 from __future__ import annotations
 
-import dataclasses
-import sys
 import time
 from pathlib import Path
 
+import _common as C
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _common as C  # noqa: E402
+from acoid_jax import cli, pipeline
 
 COLUMNS = (*C.METRICS, *C.DIAGNOSTICS)  # per run: P, R, F1, BIS, node accuracy, AUC
 
@@ -48,8 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--windows", default=None, help="comma list (default 1..8; quick 1,3)")
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick 0)")
     p.add_argument("--tag", default=None, help="output name (default fig5_temporal[-quick])")
-    args = p.parse_args(argv)
-    base = C.sizes_from(args)
+    args = C.parse(p, argv)
+    cli.enable_compile_cache()
     windows = [
         int(t) for t in (args.windows or ("1,3" if args.quick else "1,2,3,4,5,6,7,8")).split(",")
     ]
@@ -59,12 +56,17 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     rows, t0 = [], time.perf_counter()
     for t in windows:
-        sizes = dataclasses.replace(base, window=t)
-        cfg = C.scenario_config(args.scenario, sizes, logs=work / "logs", cache=work / "cache")
-        splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
+        cfg = C.scenario_config(
+            args.scenario,
+            args,
+            logs=work / "logs",
+            cache=work / "cache",
+            extra=["--data.window", str(t)],
+        )
+        splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
         for seed in seeds:
             run_dir = work / "runs" / tag / f"T{t}-s{seed}"
-            got = C.run_ours(cfg, splits, run_dir, seed, log=print)
+            got = C.ours_rows(cfg, splits, run_dir, seed)
             ref = got["ref_appearance_mean"]  # the learning-free level at this T
             rows.append(
                 {"window": t, "seed": seed, **{m: got["ours"][m] for m in COLUMNS}}

@@ -13,17 +13,13 @@ after which no later one beats it by more than 0.5 points of node accuracy).
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C
 
-import _common as C  # noqa: E402
-
-from acoid_jax import config as config_lib  # noqa: E402
-from acoid_jax import diagnostics, train  # noqa: E402
-from acoid_jax import evaluate as eval_lib  # noqa: E402
+from acoid_jax import cli, diagnostics, pipeline, training
+from acoid_jax import config as config_lib
 
 PLATEAU = 0.005  # node accuracy within which later evaluations count as no better
 
@@ -36,7 +32,7 @@ def parse(argv):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--loss", default=None, help="train.loss (default: the config's)")
     p.add_argument("--tag", default=None)
-    return p.parse_args(argv)
+    return C.parse(p, argv)
 
 
 def plateau_step(rows: list[dict]) -> int:
@@ -51,7 +47,7 @@ def plateau_step(rows: list[dict]) -> int:
 
 def curve(cfg, splits, out: Path) -> tuple[list[dict], dict]:
     """(evaluation rows, {reference title: diagnostics}) of one training run."""
-    res = train.train(cfg, splits["train"], splits["val"], out, quiet=True)
+    res = training.train(cfg, splits["train"], splits["val"], out, quiet=True)
     rows = [r for r in res.history if "val_node_acc" in r]
     refs = {
         diagnostics.REFERENCE_TITLES[k]: diagnostics.diagnose(
@@ -64,7 +60,7 @@ def curve(cfg, splits, out: Path) -> tuple[list[dict], dict]:
 
 def main(argv=None) -> int:
     args = parse(argv)
-    sizes = C.sizes_from(args)
+    cli.enable_compile_cache()
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     extra = ["--train.eval_every", str(args.eval_every), "--train.seed", str(args.seed)]
@@ -73,11 +69,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for scen, folder in targets:
         base = "normal-1" if folder else scen
-        cfg = C.scenario_config(base, sizes, logs=work / "logs", cache=work / "cache", extra=extra)
+        cfg = C.scenario_config(base, args, logs=work / "logs", cache=work / "cache", extra=extra)
         if folder:
-            splits, _ = eval_lib.load_splits(folder, ("train", "val"))
+            splits = pipeline.splits(cfg, folder, ("train", "val"))
         else:
-            splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
+            splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
         tag = args.tag or (Path(folder).name if folder else scen) + ("-quick" if args.quick else "")
         rows, refs = curve(cfg, splits, work / "runs" / f"curve-{tag}")
         table = [

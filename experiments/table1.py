@@ -20,9 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C
 
-import _common as C  # noqa: E402
+from acoid_jax import cli, pipeline
 
 SCENARIOS = ("normal-1", "normal-2", "normal-3", "crowd")
 
@@ -33,7 +33,7 @@ def parse(argv):
     p.add_argument("--methods", default=",".join(C.METHODS))
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
     p.add_argument("--tag", default=None, help="output name (default table1 / table1-quick)")
-    return p.parse_args(argv)
+    return C.parse(p, argv)
 
 
 COLUMNS = (*C.METRICS, "node_acc")  # per scenario; node accuracy needs no budget
@@ -61,8 +61,16 @@ def markdown(rows: list[dict], floors: dict, scenarios, methods, note: str) -> s
     return "\n".join(lines) + "\n"
 
 
-def write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0) -> None:
-    fields = ["scenario", "method", "seed", *C.METRICS, "tau", *C.DIAGNOSTICS]
+def write(out, tag, rows, floors, scenarios, methods, sizes: str, seeds, argv, t0) -> None:
+    fields = [
+        "scenario",
+        "method",
+        "seed",
+        *C.METRICS,
+        "tau",
+        *C.DIAGNOSTICS,
+        *C.BASELINE_DIAGNOSTICS,
+    ]
     C.write_csv(out / f"{tag}.csv", rows, fields)
     done = [s for s in scenarios if s in floors]
     wall = time.perf_counter() - t0
@@ -77,7 +85,7 @@ def write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0) ->
 
 def main(argv=None) -> int:
     args = parse(argv)
-    sizes = C.sizes_from(args)
+    cli.enable_compile_cache()
     scenarios = args.scenarios.split(",")
     methods = args.methods.split(",")
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
@@ -85,29 +93,29 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     tag = args.tag or ("table1-quick" if args.quick else "table1")
     rows, floors, t0 = [], {}, time.perf_counter()
-    print(f"{tag}: scenarios {scenarios}, methods {methods}, seeds {seeds}, {sizes}")
+    sizes = None
     for scen in scenarios:
-        cfg = C.scenario_config(scen, sizes, logs=work / "logs", cache=work / "cache")
+        cfg = C.scenario_config(scen, args, logs=work / "logs", cache=work / "cache")
+        if sizes is None:
+            sizes = C.describe(cfg, args)
+            print(f"{tag}: scenarios {scenarios}, methods {methods}, seeds {seeds}, {sizes}")
         print(f"[{scen}] data ({time.perf_counter() - t0:.0f} s)")
-        splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
+        splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
         floors[scen] = C.appearance_floor(cfg)
         for seed in seeds:
-            if {"ours", "ours_ne"} & set(methods):
-                got = C.run_ours(
-                    cfg, splits, work / "runs" / tag / f"{scen}-s{seed}", seed, log=print
+            ours = [m for m in ("ours", "ours_ne") if m in methods]
+            if ours:
+                got = C.ours_rows(
+                    cfg,
+                    splits,
+                    work / "runs" / tag / f"{scen}-s{seed}",
+                    seed,
+                    policies=ours,
+                    references=seed == seeds[0],  # the references do not depend on it
                 )
-                rows += [
-                    {"scenario": scen, "method": m, "seed": seed, **got[m]}
-                    for m in ("ours", "ours_ne")
-                    if m in methods
-                ]
-                if seed == seeds[0]:  # the learning-free references do not depend on it
-                    rows += [
-                        {"scenario": scen, "method": m, "seed": seed, **got[m]}
-                        for m in C.REFERENCE_METHODS
-                    ]
+                rows += [{"scenario": scen, "method": m, "seed": seed, **r} for m, r in got.items()]
             for name in [m for m in methods if m not in ("ours", "ours_ne")]:
-                row = C.run_baseline(name, cfg, splits, seed, sizes, log=print)
+                row = C.baseline_row(name, cfg, splits, seed, args)
                 rows.append({"scenario": scen, "method": name, "seed": seed, **row})
         # written after every scenario, so a long run that is stopped keeps what it has
         write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0)

@@ -15,16 +15,13 @@ experiments/results/val_study-SCENARIO.csv.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C
 
-import _common as C  # noqa: E402
-
-from acoid_jax import config as config_lib  # noqa: E402
-from acoid_jax import evaluate, train  # noqa: E402
+from acoid_jax import cli, pipeline
+from acoid_jax import config as config_lib
 
 
 def variants(specs: list[str]) -> dict[str, list[str]]:
@@ -40,24 +37,25 @@ def main(argv=None) -> int:
     p.add_argument("--scenario", default="normal-1")
     p.add_argument("--seeds", default="0,1")
     p.add_argument("variant", nargs="+", help="NAME=OVERRIDES, e.g. 'sun=--train.loss sun'")
-    args = p.parse_args(argv)
-    sizes = C.sizes_from(args)
+    args = C.parse(p, argv)
+    cli.enable_compile_cache()
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = C.scenario_config(args.scenario, sizes, logs=work / "logs", cache=work / "cache")
+    base = C.scenario_config(args.scenario, args, logs=work / "logs", cache=work / "cache")
     rows = []
     for name, extra in variants(args.variant).items():
         for seed in [int(s) for s in args.seeds.split(",")]:
             cfg = config_lib.apply_overrides(base, [*extra, "--train.seed", str(seed)])
-            splits, _ = C.dataset(cfg, log=lambda s: print("   ", s))
-            val = {"train": splits["train"], "val": splits["val"], "test": splits["val"]}
+            splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
             t0 = time.perf_counter()
             run = work / "runs" / "val_study" / f"{args.scenario}-{name}-s{seed}"
-            res = train.train(cfg, val["train"], None, run, quiet=True)
-            rep = evaluate.report(cfg, res.params, val, policies=("ours", "ours_ne"), seed=seed)
+            # trained without a look at the validation run, then scored on it
+            ours = pipeline.fit("ours", cfg, {"train": splits["train"]}, seed=seed, out=run)
+            emb = pipeline.embed(ours, cfg, splits, ["val"])
+            tau = pipeline.choose_tau(emb, cfg, seed=seed)
             row = {"variant": name, "overrides": " ".join(extra), "seed": seed}
             for pol in ("ours", "ours_ne"):
-                got = C._row(rep["policies"][pol])
+                got = pipeline.score(emb, cfg, policy=pol, split="val", seed=seed, tau=tau).row()
                 row |= {f"{pol}_{k}": got[k] for k in ("f1", "bis")}
             row["seconds"] = round(time.perf_counter() - t0, 1)
             rows.append(row)

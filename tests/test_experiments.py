@@ -1,13 +1,18 @@
-"""The experiment scripts run end to end (tiny sizes; the full quick runs are slow)."""
+"""The experiment scripts run end to end (tiny sizes; the full quick runs are slow), as
+thin scripts: no sys.path edits, nothing run at import, their sizes config values."""
 
 import csv
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from acoid_jax import config
+
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted((ROOT / "experiments").glob("*.py"))
 
 
 def run(script, *args, timeout=900):
@@ -126,3 +131,98 @@ def test_val_study_smoke(tmp_path):
     for r in got:
         assert 0.0 <= float(r["ours_f1"]) <= 1.0 and 0.0 <= float(r["ours_ne_f1"]) <= 1.0
     assert '"variant": "pool1"' in out
+
+
+POSE_ARGS = ("--scenarios", "normal-1", "--seeds", "0", "--seconds", "6", "--steps", "3")
+
+
+def test_pose_resumes_from_its_csv(tmp_path):
+    """Rows already in the CSV are kept and not recomputed (no simulation, no training):
+    the Markdown is rebuilt from them, with the targets' table."""
+    out = tmp_path / "r"
+    out.mkdir()
+    fields = ["scenario", "method", "seed", "success_rate", "no_estimate_rate"]
+    with open(out / "pose-quick.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        for method, succ in (("ours", 0.6), ("random_sharing", 0.2), ("gcn_gm", 0.4)):
+            w.writerow(dict(scenario="normal-1", method=method, seed=0, success_rate=succ))
+    args = ["--methods", "ours,random_sharing,gcn_gm", "--work", str(tmp_path / "w")]
+    printed = run("pose.py", "--quick", *POSE_ARGS, *args, "--out", str(out))
+    assert "every row already in pose-quick.csv" in printed
+    assert not (tmp_path / "w").exists()  # nothing simulated or trained
+    got = [r["method"] for r in rows(out / "pose-quick.csv")]
+    assert got == ["ours", "random_sharing", "gcn_gm"]
+    md = (out / "pose-quick.md").read_text()
+    assert "| normal-1 | 0.6000 | 0.2000 | 3.00 | gcn_gm 0.4000 | yes |" in md
+
+
+@pytest.mark.slow
+def test_pose_smoke(tmp_path):
+    """`pose.py --quick` at tiny sizes: ours, random sharing and one baseline get pose and
+    fusion rows; a second call finds every row in the CSV and recomputes nothing."""
+    args = [*POSE_ARGS, "--baseline-steps", "3", "--methods", "ours,random_sharing,gcn_gm"]
+    args += ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")]
+    run("pose.py", "--quick", *args)
+    got = rows(tmp_path / "r" / "pose-quick.csv")
+    assert [r["method"] for r in got] == ["ours", "random_sharing", "gcn_gm"]
+    for r in got:
+        assert 0.0 <= float(r["success_rate"]) <= 1.0 and int(r["pairs"]) > 0
+        assert float(r["success_rate"]) + float(r["no_estimate_rate"]) <= 1.0
+        assert float(r["duplicates_per_pair"]) >= 0.0 and 0.0 <= float(r["f1"]) <= 1.0
+        assert len(r["success_by_rounds"].split(";")) == 3
+    md = (tmp_path / "r" / "pose-quick.md").read_text()
+    assert "| random_sharing | 1 |" in md and "ours / random" in md
+    out = run("pose.py", "--quick", *args)
+    assert "every row already in pose-quick.csv" in out
+    assert rows(tmp_path / "r" / "pose-quick.csv") == got
+
+
+def test_scripts_edit_no_path_and_run_nothing_at_import():
+    """Run as `python experiments/x.py`, a script finds `_common` in its own folder (as
+    Python puts it on sys.path); importing every one changes no JAX setting."""
+    assert SCRIPTS and not [p.name for p in SCRIPTS if "sys.path" in p.read_text()]
+    names = [p.stem for p in SCRIPTS]
+    code = (
+        "import importlib, jax; before = jax.config.jax_compilation_cache_dir; "
+        f"[importlib.import_module(m) for m in {names!r}]; "
+        "assert jax.config.jax_compilation_cache_dir == before, 'compile cache set at import'"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT / "experiments", capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
+def _common():
+    spec = importlib.util.spec_from_file_location("_common", ROOT / "experiments" / "_common.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sizes_are_config_values(tmp_path):
+    """The presets, --config FILE, --section.key and the shorthands make one Config;
+    eval/checkpoint every train.steps unless set; the runs from --train-runs."""
+    C = _common()
+    toml = tmp_path / "c.toml"
+    toml.write_text("[model]\nheads = 2\nwidth = 8\n[train]\nsteps = 7\n")
+    argv = ["--quick", "--config", str(toml), "--model.width", "16", "--steps", "5", "--seed", "3"]
+    p = C.experiment_parser("x")
+    p.add_argument("--seed", type=int)
+    args = C.parse(p, argv)
+    assert args.seed == 3 and args.quick
+    cfg = C.scenario_config("normal-2", args, logs=tmp_path / "l", cache=tmp_path / "c")
+    assert (cfg.model.heads, cfg.model.width, cfg.train.steps) == (2, 16, 5)
+    assert cfg.train.eval_every == cfg.train.checkpoint_every == 5
+    assert cfg.sim.seconds == C.QUICK["sim.seconds"] and cfg.sim.scenario == "normal-2"
+    assert (cfg.data.train_seeds, cfg.data.val_seeds, cfg.data.test_seeds) == ((0,), (1,), (2,))
+    assert C.fit_options(args) == {"steps": C.QUICK["train.steps"], "lr": C.QUICK["train.lr"]}
+    more = C.parse(C.experiment_parser("x"), ["--train-runs", "3", "--train.eval_every=4"])
+    cfg = C.scenario_config("crowd", more, logs=tmp_path, cache=tmp_path)
+    assert cfg.data.train_seeds == (0, 1, 2) and cfg.data.test_seeds == (4,)
+    assert cfg.train.eval_every == 4 and cfg.train.checkpoint_every == C.SIZES["train.steps"]
+    assert cfg.model.width == C.SIZES["model.width"]
+    bad = C.parse(C.experiment_parser("x"), ["--model.nope", "1"])
+    with pytest.raises(config.ConfigError, match="nope"):
+        C.scenario_config("crowd", bad, logs=tmp_path, cache=tmp_path)
