@@ -9,7 +9,9 @@ never by frame of one run, so test windows share nothing with training windows.
 A dataset is cached as ``<cache>/<name>-<hash>/{train,val,test}.npz`` plus a
 ``manifest.json`` (source logs and their hashes, the data config, counts, overflow
 drops). The hash covers the logs' content and the data config, so changing either
-builds a new dataset instead of silently reusing a stale one.
+builds a new dataset instead of silently reusing a stale one. Splits are written
+uncompressed, so :func:`load_split` memory-maps them (``take`` reads a batch's rows, not
+the split); the compressed splits of older caches still load, into RAM.
 
 :func:`synthetic_pairs` makes a small dataset with the same fields *without* SUMO, for
 unit tests of the learning machinery; it is never used for reported results.
@@ -27,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from acoid_jax import npzmap
 from acoid_jax.config import Config, DataConfig
 from acoid_jax.graph import Detections, STGraph, slot_window, stack_graphs
 from acoid_jax.log_pairs import (  # noqa: F401 (the features: re-exported)
@@ -43,7 +46,8 @@ class DataError(Exception):
 
 
 class PairData(NamedTuple):
-    """A batch of pairs (NumPy or JAX), leading axis P.
+    """A batch of pairs (NumPy or JAX), leading axis P; a loaded split's arrays may be
+    read-only memory maps (`take` copies the rows it picks).
 
     ego, collab: STGraph with feat [P, T, O, F], pos [P, T, O, 3], mask [P, T, O], obj [P, T, O]
     run:  [P] int32  simulation seed the pair comes from
@@ -99,33 +103,71 @@ _FIELDS = ("feat", "pos", "mask", "obj")
 
 
 def save_split(path: Path, data: PairData) -> None:
+    """One split as an uncompressed .npz (memory-mappable: :mod:`acoid_jax.npzmap`)."""
     arrays = {f"ego_{k}": v for k, v in zip(_FIELDS, data.ego, strict=True)}
     arrays |= {f"col_{k}": v for k, v in zip(_FIELDS, data.collab, strict=True)}
     arrays |= {"run": data.run, "step": data.step}
     if data.ego_pose is not None and data.col_pose is not None:
         arrays |= {"ego_pose": data.ego_pose, "col_pose": data.col_pose}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
-    os.replace(tmp, path)
+    npzmap.write(path, arrays)
 
 
-def load_split(path: str | Path) -> PairData:
-    """One cached split; a clear DataError if it is missing or corrupt."""
+def load_split(path: str | Path, *, mmap: bool = True, verify: bool = True) -> PairData:
+    """One cached split; a clear DataError if it is missing or corrupt.
+
+    mmap: the arrays of an uncompressed split (every split written since 2026-12) are
+    read-only memory maps, so `take` reads only a batch's rows; a compressed split's
+    are read into RAM, as with mmap=False (np.load, everything in RAM). The values are
+    the same either way. verify: check the mapped arrays' CRC-32 once while loading
+    (a streamed read of the file, as np.load does), so damage is a DataError here.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"dataset split not found: {path}")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            ego = STGraph(*(z[f"ego_{k}"] for k in _FIELDS))
-            col = STGraph(*(z[f"col_{k}"] for k in _FIELDS))
-            poses = [z[k] if k in z.files else None for k in ("ego_pose", "col_pose")]
-            if any(p is None for p in poses):  # built before the poses were saved
-                poses = [None, None]
-            data = PairData(ego, col, z["run"], z["step"], *poses)
+        if mmap:
+            data = _pair_data(npzmap.read(path, verify=verify))
+        else:
+            with np.load(path, allow_pickle=False) as z:
+                npzmap.check_directory(z.zip)
+                data = _pair_data(z)
     except Exception as err:  # zipfile, zlib, KeyError, ValueError: all mean corrupt
         raise DataError(f"dataset file {path} is corrupt or incomplete: {err}") from None
+    _check_shapes(data, path)
     return data
+
+
+def _pair_data(z) -> PairData:
+    """PairData from a mapping of saved arrays (np.load's NpzFile or a dict); poses in
+    both or neither (built before the poses were saved), no other names."""
+    poses = ("ego_pose", "col_pose")
+    names, known = set(z), {f"{s}_{k}" for s in ("ego", "col") for k in _FIELDS}
+    if names - known - {"run", "step", *poses} or len(names & set(poses)) == 1:
+        raise DataError(f"unexpected set of arrays {sorted(names)}")
+    ego = STGraph(*(z[f"ego_{k}"] for k in _FIELDS))
+    col = STGraph(*(z[f"col_{k}"] for k in _FIELDS))
+    got = [z[k] for k in poses] if poses[0] in names else [None, None]
+    return PairData(ego, col, z["run"], z["step"], *got)
+
+
+def _check_shapes(d: PairData, path: Path) -> None:
+    """DataError unless the shapes agree: [P, T, O, F], [P, T, O, 3], [P, T, O] in both
+    graphs, [P] run and step, [P, 4] poses."""
+    n, mask, feat = d.run.shape[:1], d.ego.mask.shape, d.ego.feat.shape
+    grid = n + mask[1:3]
+    want = [("run", d.run, n), ("step", d.step, n)]
+    for side, g in (("ego", d.ego), ("col", d.collab)):
+        want += [(f"{side}_feat", g.feat, grid + feat[3:]), (f"{side}_pos", g.pos, grid + (3,))]
+        want += [(f"{side}_mask", g.mask, grid), (f"{side}_obj", g.obj, grid)]
+    if d.ego_pose is not None:
+        want += [("ego_pose", d.ego_pose, n + (4,)), ("col_pose", d.col_pose, n + (4,))]
+    ranks = d.run.ndim == 1 and len(mask) == 3 and len(feat) == 4
+    for name, a, shape in want:
+        if not ranks or a.shape != shape:
+            raise DataError(
+                f"dataset file {path} is corrupt: its arrays disagree in shape "
+                f"({name} {a.shape}, ego_mask {mask}, ego_feat {feat}, run {d.run.shape})"
+            )
 
 
 def file_hash(path: str | Path) -> str:

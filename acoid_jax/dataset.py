@@ -14,15 +14,22 @@ The dataset lands in ``data.cache``/<name>-<hash>, the hash over the logs' conte
 the data config; a second call with the same inputs reuses it (nothing is rebuilt).
 Prints the folder and the per-split counts; ``--json`` prints the manifest instead.
 Every experiment and ``train --data DIR`` reads such a folder.
+
+Splits are written uncompressed and load memory-mapped. A folder built before that
+(compressed splits, loaded whole into RAM) is rewritten in place, its manifest (and so
+its key and manifest hash) untouched, by
+
+    python -m acoid_jax.dataset --uncompress data/cache/normal-2-<hash>
 """
 
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from acoid_jax import cli
+from acoid_jax import cli, npzmap
 from acoid_jax import data as data_lib
 
 
@@ -32,6 +39,9 @@ def _parser():
         p.add_argument(f"--{split}", nargs="+", metavar="LOG", help=f"{split} logs (.mcap)")
     p.add_argument("--name", help="dataset name (default: the scenario or network name)")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    p.add_argument(
+        "--uncompress", metavar="DIR", help="rewrite dataset DIR's compressed splits uncompressed"
+    )
     return p
 
 
@@ -79,9 +89,33 @@ def build(cfg, logs: dict[str, list[Path]] | None, name: str | None = None, *, l
     return data_lib.build(logs, cfg.data, name or default, log=log)
 
 
+def uncompress(folder, *, log=print) -> list[str]:
+    """The splits of dataset `folder` that were compressed, now rewritten uncompressed
+    (memory-mappable), byte for byte the same arrays; the manifest is not touched. Each
+    is streamed to a temporary file renamed over the old one, so a process that has the
+    old file open keeps reading it; DataError for a missing or corrupt split."""
+    folder = Path(folder)
+    done = []
+    for split, name in data_lib.read_manifest(folder).get("splits", {}).items():
+        path = folder / name
+        try:
+            if npzmap.is_stored(path):
+                continue
+            npzmap.copy_stored(path, path)
+        except (OSError, zipfile.BadZipFile, npzmap.NpzError) as err:
+            raise data_lib.DataError(f"cannot rewrite dataset split {path}: {err}") from None
+        log(f"{split}: {path} rewritten uncompressed ({path.stat().st_size / 1e6:.0f} MB)")
+        done.append(split)
+    return done
+
+
 @cli.entry
 def main(argv: Sequence[str] | None = None) -> int:
     args, cfg = cli.parse(_parser(), argv)
+    if args.uncompress:
+        done = uncompress(args.uncompress)
+        print(f"dataset: {args.uncompress} ({len(done)} split(s) rewritten)")
+        return 0
     logs = logs_from_args(args)
     folder, manifest = build(cfg, logs, args.name, log=print if not args.json else (lambda _: None))
     if args.json:

@@ -162,6 +162,7 @@ def test_dataset_command_builds_from_a_scenario_then_reuses_it(tiny, capsys):
     assert dataset.main([*_flags(cfg), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["folder"] == folder and doc["counts"]["train"]["pairs"] > 0
+    assert isinstance(data.load_split(expect / "train.npz").ego.feat, np.memmap)  # mappable
     mtime = (expect / "train.npz").stat().st_mtime_ns
     assert dataset.main(_flags(cfg)) == 0 and "reusing" in capsys.readouterr().out
     assert (expect / "train.npz").stat().st_mtime_ns == mtime  # reused, not rebuilt

@@ -332,6 +332,82 @@ def test_concatenated_empty_and_foreign_files(logs, capsys, record_property):
 
 
 # ----------------------------------------------------------------------------------
+# Dataset split files: the uncompressed (memory-mapped) and the old compressed .npz.
+
+
+def split_digest(d) -> str:
+    h = hashlib.sha256()
+    _arrays_digest(h, [a for a in (*d.ego, *d.collab, *d[2:]) if a is not None])
+    return h.hexdigest()
+
+
+SPLIT_READS = {
+    "mmap": lambda p: split_digest(data.load_split(p)),
+    "ram": lambda p: split_digest(data.load_split(p, mmap=False)),
+}
+
+
+def check_split(t: Tally, root, blob: bytes, ref: str, what: str) -> None:
+    t.cases += 1
+    path = root / f"split{t.cases}.npz"
+    path.write_bytes(blob)
+    for name, read in SPLIT_READS.items():
+        try:
+            got = read(path)
+        except data.DataError:
+            t.errors += 1
+            continue
+        except Exception as exc:
+            tb = traceback.extract_tb(exc.__traceback__)[-1]
+            t.failures.append(f"{what} {name}: {type(exc).__name__}: {exc} at {tb.lineno}")
+            continue
+        if got == ref:
+            t.same += 1
+        else:
+            t.failures.append(f"{what} {name}: different data")
+    path.unlink()
+
+
+@pytest.mark.parametrize("fmt", ["stored", "compressed"])
+def test_dataset_splits(fmt, tmp_path, capsys, record_property):
+    """Cuts at every member boundary and at random, bit flips, overwrites, junk: every
+    way of reading a split gives the clean data or a DataError."""
+    t, rng = Tally(f"split-{fmt}"), np.random.default_rng(7)
+    d = data.synthetic_pairs(6, window=2, slots=3, feat_dim=3, seed=1)
+    d = d._replace(ego_pose=rng.normal(size=(6, 4)), col_pose=rng.normal(size=(6, 4)))
+    path = tmp_path / "clean.npz"
+    data.save_split(path, d)
+    if fmt == "compressed":  # the format of the caches built before 2026-12-15
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        np.savez_compressed(path, **arrays)
+    blob, ref = path.read_bytes(), split_digest(d)
+    check_split(t, tmp_path, blob, ref, "clean")
+    assert t.same == 2
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        bounds = {i.header_offset + k for i in z.infolist() for k in (-1, 0, 1, 30, 40, 120)}
+    bounds |= {len(blob) - k for k in (1, 22, 23)}
+    for cut in sorted({0, 1, *bounds, *rng.integers(0, len(blob), 25).tolist()}):
+        check_split(t, tmp_path, blob[: max(cut, 0)], ref, f"cut at {cut}")
+    for pos in rng.integers(0, len(blob), 150):
+        check_split(t, tmp_path, flip(blob, int(pos), int(rng.integers(8))), ref, f"flip at {pos}")
+    for at in rng.integers(0, len(blob) - 8, 20):
+        junk = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
+        check_split(t, tmp_path, blob[:at] + junk + blob[at + 8 :], ref, f"overwrite at {at}")
+    for what, other in {
+        "concatenated": blob + blob,
+        "empty": b"",
+        "zeros": bytes(len(blob)),
+        "text": b"not a split\n" * 20,
+    }.items():
+        check_split(t, tmp_path, other, ref, what)
+    t.report(capsys, record_property)
+    assert t.cases >= 200 and t.errors >= 300
+
+
+# ----------------------------------------------------------------------------------
 # Checkpoints.
 
 MODEL = ["--model.in_proj", "8", "--model.width", "8", "--model.heads", "2"]
