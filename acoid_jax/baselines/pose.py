@@ -1,0 +1,277 @@
+"""Pose and fusion of the baselines under the bandwidth protocol (issue 15, item 5).
+
+The baselines' counterpart of `acoid_jax.pose_eval`: per pair, the protocol's random
+query nodes (`sharing.share` with ``policy="random"``, the keys of
+`protocol.pair_counts`, so the held sets are those `protocol.evaluate` scores) -> after
+every round the baseline's collaborator -> ego match (`module.probs` of the received
+nodes, `protocol._match` at τ) -> `pose.correspondences_from_match` ->
+`pose.ransac_2d` -> `pose.pose_error` against the true `pose.relative_pose`, and the fused
+list (`fusion.fuse` with the estimated pose, merging only RANSAC's inliers by default,
+and `fusion.fusion_quality`), exactly as `pose_eval` does for ours.
+
+One cached, jitted, vmapped program per (module, module config, k_max, PoseOptions),
+as `protocol._program`: params, pairs, pose inputs, keys, budgets `[B_k, R]` and τ are
+its arguments, so budgets, τ and trained params of one shape share a compiled program
+(`n_traces()` counts traces). The host reduces like ours: `pose.pose_summary` over the
+pairs and the fusion counts summed (`pose_grid` -> `pose_eval.PoseGrid`, `pose_metrics`
+-> the dict of `pose_eval.pose_metrics`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acoid_jax import data as data_lib
+from acoid_jax import sharing, tracing
+from acoid_jax.baselines.protocol import _match, _static_key, _stub_embeddings, _tau
+from acoid_jax.batching import padded_chunks
+from acoid_jax.fusion import fuse, fusion_quality
+from acoid_jax.graph import Pair
+from acoid_jax.pose import (
+    apply,
+    correspondences_from_match,
+    pose_error,
+    pose_summary,
+    ransac_2d,
+    relative_pose,
+)
+from acoid_jax.pose_eval import (
+    FUSION_SUMS,
+    PairPose,
+    PoseGrid,
+    PoseInputs,
+    PoseOptions,
+    pose_inputs,
+)
+from acoid_jax.sharing import PairEmbeddings
+
+# --------------------------------------------------------------------------- device
+
+
+def pose_from_match(
+    emb: PairEmbeddings, inp: PoseInputs, received, m, key, opts: PoseOptions
+) -> PairPose:
+    """One pair, one round, from the collaborator -> ego match `m` of the `received [O]`
+    collaborator nodes: correspondences, RANSAC, pose error, fused list and its quality.
+    `emb` gives the masks and ids only; `inp` is one pair's `PoseInputs` (no P axis).
+    (The same steps as `pose_eval._pair_round` after its `matching.match`.)"""
+    corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
+    est = ransac_2d(
+        corr.src,
+        corr.dst,
+        corr.valid,
+        key,
+        iters=opts.iters,
+        inlier_m=opts.inlier_m,
+        min_inliers=opts.min_inliers,
+    )
+    true = relative_pose(inp.ego_pose, inp.col_pose)
+    t_err, yaw_err = pose_error(est.pose, true)
+    m_fuse = m._replace(matched=m.matched & est.inliers) if opts.inliers_only else m
+    fused = fuse(inp.ego_pos, emb.ego.mask, inp.col_pos, received, m_fuse, est.pose)
+    q = fusion_quality(
+        fused,
+        inp.ego_pos,
+        emb.ego.obj,
+        emb.col.obj,
+        col_ref=apply(true, inp.col_pos),
+        gain_m=opts.gain_m,
+    )
+    return PairPose(t_err, yaw_err, est.ok, corr.valid.sum(dtype=jnp.int32), est.n_inliers, q)
+
+
+def pair_pose(
+    module, params, cfg, pair: Pair, inp: PoseInputs, budgets, key, tau, k_max: int, opts
+) -> PairPose:
+    """PairPose `[R]` of one pair after every round for per-round budgets `[R]`, random
+    query nodes. Keys: (share, probs) = split(key), as `protocol.pair_counts`; RANSAC
+    uses fold_in(key, 1), the same for every budget and round (common random numbers)."""
+    emb = _stub_embeddings(pair)
+    k_share, k_prob = jax.random.split(key)
+    rkey = jax.random.fold_in(key, 1)
+    res = sharing.share(emb, budgets, policy="random", key=k_share, k_max=k_max)
+
+    def one(sc):
+        m = _match(module.probs(params, pair, sc, cfg, key=k_prob), sc, tau)
+        return pose_from_match(emb, inp, sc, m, rkey, opts)
+
+    return jax.vmap(one)(res.sent_col)
+
+
+_PROGRAMS: dict = {}
+
+
+def _program(module, cfg, k_max: int, opts: PoseOptions) -> Callable:
+    """`fn(params, pairs [P], inputs [P], keys [P], budgets [B_k, R], tau) -> PairPose
+    [P, B_k, R]`, jitted; module, cfg, k_max and the options are closed over (static)."""
+    cache_key = (_static_key(module), _static_key(cfg), k_max, opts)
+    if cache_key not in _PROGRAMS:
+
+        def one(params, pair, inp, key, budgets, tau):
+            def per_budget(b):
+                return pair_pose(module, params, cfg, pair, inp, b, key, tau, k_max, opts)
+
+            return jax.vmap(per_budget)(budgets)
+
+        def run(params, pairs, inputs, keys, budgets, tau):
+            tracing.count(("baseline_pose", *cache_key[2:]))  # once per trace, not per call
+            axes = (None, 0, 0, 0, None, None)
+            return jax.vmap(one, in_axes=axes)(params, pairs, inputs, keys, budgets, tau)
+
+        _PROGRAMS[cache_key] = (jax.jit(run), module, cfg)  # module, cfg: pinned for ids
+    return _PROGRAMS[cache_key][0]
+
+
+def n_traces() -> int:
+    """How often a baseline pose program was traced, all programs together (tests)."""
+    return tracing.total("baseline_pose")
+
+
+# --------------------------------------------------------------------------- host
+
+
+def pose_outputs(
+    module,
+    params,
+    cfg,
+    data: data_lib.PairData,
+    budgets,
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int = 32,
+    options: PoseOptions = PoseOptions(),
+    batch: int = 64,
+    inputs: PoseInputs | None = None,
+) -> PairPose:
+    """NumPy PairPose `[P, B_k, R]` of the pairs of `data` for budgets `[B_k, R]`, in
+    chunks of `batch` pairs (one shape: the last chunk is padded, then cut). The pair
+    keys are `split(key(seed), P)`, as `protocol.evaluate`'s."""
+    inputs = pose_inputs(data) if inputs is None else inputs
+    pairs = Pair(data.ego, data.collab)
+    n = int(np.asarray(data.ego.mask).shape[0])
+    if inputs.col_pos.shape[0] != n:
+        raise ValueError(f"pose inputs of {inputs.col_pos.shape[0]} pairs for {n} pairs")
+    b = jnp.asarray(np.asarray(budgets, np.int32))
+    if b.ndim != 2:
+        raise ValueError(f"budgets must be [B_k, R], got shape {tuple(b.shape)}")
+    fn = _program(module, cfg, k_max, options)
+    batch = max(1, min(batch, n))  # a small split: no chunk bigger than itself
+    keys = jax.random.split(jax.random.key(seed), n)
+    t, parts = _tau(tau), []
+    for c in padded_chunks(n, batch):
+        pair, inp = jax.tree.map(lambda a, i=c.index: a[i], (pairs, inputs))
+        out = fn(params, pair, inp, keys[c.index], b, t)
+        keep = int(c.real.sum())  # the padding is at the end of the last chunk
+        parts.append(jax.tree.map(lambda a, m=keep: np.asarray(a[:m]), out))
+    return jax.tree.map(lambda *a: np.concatenate(a), *parts)
+
+
+def grid_from_outputs(out: PairPose, budgets, options: PoseOptions = PoseOptions()) -> PoseGrid:
+    """`PoseGrid [B_k, R]` of device outputs `[P, B_k, R]`: `pose_summary` per cell over
+    the pairs (a missing estimate is a failure), fusion counts summed over the pairs."""
+    b = np.asarray(budgets, np.int32)
+    stats = np.full((4, *b.shape), np.nan)
+    for i in np.ndindex(*b.shape):
+        cell = (slice(None), *i)
+        s = pose_summary(
+            out.t_err[cell],
+            out.yaw_err[cell],
+            out.ok[cell],
+            t_thresh=options.t_thresh,
+            yaw_thresh_deg=options.yaw_thresh_deg,
+        )
+        stats[cell] = (s.success_rate, s.no_estimate_rate, s.median_t_err, s.median_yaw_err_deg)
+    fusion = {k: np.asarray(getattr(out.fusion, k)).sum(0) for k in FUSION_SUMS}
+    fusion["n_corr"] = np.asarray(out.n_corr).sum(0)
+    fusion["n_inliers"] = np.asarray(out.n_inliers).sum(0)
+    return PoseGrid(b.copy(), *stats, fusion=fusion, n_pairs=int(np.asarray(out.ok).shape[0]))
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def metrics_from_grid(g: PoseGrid, options: PoseOptions = PoseOptions(), row: int = 0) -> dict:
+    """The JSON-able dict of `pose_eval.pose_metrics` for budget row `row` of a grid,
+    after its last round (`success_by_rounds`: after every round)."""
+    f = {k: v[row, -1] for k, v in g.fusion.items()}
+    n = g.n_pairs
+    rows = f["n_merged_rows"]
+    return {
+        "pairs": n,
+        "success_rate": _num(g.success_rate[row, -1]),
+        "no_estimate_rate": _num(g.no_estimate_rate[row, -1]),
+        "median_t_err_m": _num(g.median_t_err[row, -1]),
+        "median_yaw_err_deg": _num(g.median_yaw_err_deg[row, -1]),
+        "t_thresh_m": float(options.t_thresh),
+        "yaw_thresh_deg": float(options.yaw_thresh_deg),
+        "success_by_rounds": [_num(x) for x in g.success_rate[row]],
+        "correspondences_per_pair": float(f["n_corr"]) / n,
+        "inliers_per_pair": float(f["n_inliers"]) / n,
+        "fusion": {k: int(f[k]) for k in FUSION_SUMS if k != "merged_err_sum"}
+        | {"merged_err_m": _num(f["merged_err_sum"] / rows) if rows else None},
+    }
+
+
+def pose_grid(
+    module,
+    params,
+    cfg,
+    data: data_lib.PairData,
+    budgets,
+    rounds: int,
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int = 32,
+    options: PoseOptions = PoseOptions(),
+    batch: int = 64,
+) -> PoseGrid:
+    """Pose success and fusion of a baseline over every (budget, interaction count 1..R):
+    budgets `[B_k]` (k per round) or `[B_k, R]`; random query nodes, key(seed)."""
+    b = np.asarray(budgets, np.int32)
+    b = np.broadcast_to(b[:, None], (b.shape[0], rounds)) if b.ndim == 1 else b
+    if b.shape[1] != rounds:
+        raise ValueError(f"budgets have {b.shape[1]} rounds, expected {rounds}")
+    out = pose_outputs(
+        module, params, cfg, data, b, tau, seed=seed, k_max=k_max, options=options, batch=batch
+    )
+    return grid_from_outputs(out, b, options)
+
+
+def pose_metrics(
+    module,
+    params,
+    cfg,
+    data: data_lib.PairData,
+    budgets,
+    tau: float,
+    *,
+    seed: int = 0,
+    k_max: int = 32,
+    options: PoseOptions = PoseOptions(),
+    batch: int = 64,
+) -> dict:
+    """`pose_eval.pose_metrics`' dict for a baseline after the last of R = len(budgets)
+    rounds (per-round budgets `[R]`), random query nodes, threshold τ."""
+    b = np.asarray(budgets, np.int32).reshape(1, -1)
+    g = pose_grid(
+        module,
+        params,
+        cfg,
+        data,
+        b,
+        b.shape[1],
+        tau,
+        seed=seed,
+        k_max=k_max,
+        options=options,
+        batch=batch,
+    )
+    return metrics_from_grid(g, options)

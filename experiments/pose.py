@@ -1,0 +1,309 @@
+"""Relative pose and the fused object list from the correspondences (issue 15, item 5).
+
+    python experiments/pose.py                          # full: 4 scenarios x 3 seeds
+    python experiments/pose.py --quick                  # tiny smoke version
+    python experiments/pose.py --scenarios normal-1 --seeds 1   # one cell; rows are kept
+
+For every scenario and training seed: train our model and each baseline (Table I's
+sizes and protocol: k = 4 nodes per round, R = 3 rounds, every τ chosen on the
+validation run by CoID F1), then on the held-out test run the collaborator -> ego match
+after the last round -> correspondences -> RANSAC -> the collaborator's pose in the ego
+frame, scored against the logged ground-truth poses (success: translation error < 1 m
+and yaw error < 5°), and the fused object list (duplicates left, objects gained,
+merged-position error). Rows:
+
+* ours, ours_ne: our model, sharing policy "ours" / "ours_ne" (`pose_eval`);
+* random_sharing: our model's embeddings and matcher, random query nodes
+  (policy "random", its own τ chosen on validation with that policy);
+* gcn_gm, dgmc, bdgm: the baselines, random query nodes (`baselines.pose`).
+
+Resumable: rows already in the output CSV (same scenario, method, seed) are kept and not
+recomputed (`--fresh` starts over); results are written after every row. Writes
+experiments/results/{tag}.{csv,md} (tag: pose / pose-quick, or --tag).
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from pathlib import Path
+
+import _common as C
+import numpy as np
+
+from acoid_jax import cli, coid_eval, pipeline, pose_eval
+from acoid_jax import config as config_lib
+from acoid_jax.baselines import pose as bpose
+
+SCENARIOS = ("normal-1", "normal-2", "normal-3", "crowd")
+OURS = ("ours", "ours_ne", "random_sharing")  # one trained model
+METHODS = (*OURS, *pipeline.BASELINE_NAMES)
+POLICY = {"ours": "ours", "ours_ne": "ours_ne", "random_sharing": "random"}
+FIELDS = (
+    "scenario", "method", "seed", "pairs", "success_rate", "no_estimate_rate",
+    "median_t_err_m", "median_yaw_err_deg", "success_by_rounds", "corr_per_pair",
+    "inliers_per_pair", "duplicates_per_pair", "gained_per_pair", "added_per_pair",
+    "merged_per_pair", "merged_correct_frac", "merged_err_m", "f1", "bis", "tau", "seconds",
+    "success_by_k",
+)  # fmt: skip
+SHOWN = (  # (column, header) of the Markdown tables
+    ("success_rate", "pose success"),
+    ("no_estimate_rate", "no estimate"),
+    ("median_t_err_m", "median t err (m)"),
+    ("median_yaw_err_deg", "median yaw err (°)"),
+    ("corr_per_pair", "matches/pair"),
+    ("duplicates_per_pair", "duplicates/pair"),
+    ("gained_per_pair", "gained/pair"),
+    ("merged_err_m", "merged err (m)"),
+    ("f1", "CoID F1"),
+)
+
+
+def parse(argv):
+    p = C.experiment_parser(__doc__)
+    p.add_argument("--scenarios", default=",".join(SCENARIOS))
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
+    p.add_argument("--tag", default=None, help="output name (default pose / pose-quick)")
+    p.add_argument("--fresh", action="store_true", help="ignore rows already in the CSV")
+    p.add_argument(
+        "--sweep-k",
+        default="",
+        help="also pose success after R rounds at these k per round (e.g. 1,2,8), same τ",
+    )
+    return C.parse(p, argv)
+
+
+def row_from_metrics(m: dict, extra: dict) -> dict:
+    """One CSV row of a `pose_metrics` dict (per-pair fusion rates)."""
+    n, f = m["pairs"], m["fusion"]
+    nan = float("nan")
+    return {
+        "pairs": n,
+        "success_rate": m["success_rate"],
+        "no_estimate_rate": m["no_estimate_rate"],
+        "median_t_err_m": nan if m["median_t_err_m"] is None else m["median_t_err_m"],
+        "median_yaw_err_deg": nan if m["median_yaw_err_deg"] is None else m["median_yaw_err_deg"],
+        "success_by_rounds": ";".join(f"{x:.4f}" for x in m["success_by_rounds"]),
+        "corr_per_pair": m["correspondences_per_pair"],
+        "inliers_per_pair": m["inliers_per_pair"],
+        "duplicates_per_pair": f["duplicates"] / n,
+        "gained_per_pair": f["gained"] / n,
+        "added_per_pair": f["n_added"] / n,
+        "merged_per_pair": f["n_merged"] / n,
+        "merged_correct_frac": f["n_merged_correct"] / f["n_merged"] if f["n_merged"] else nan,
+        "merged_err_m": nan if f["merged_err_m"] is None else f["merged_err_m"],
+    } | extra
+
+
+def _sweep(grid, ks) -> dict:
+    """{"success_by_k": "k:success;..."} after the last round, grid rows 1.. (`_grid`)."""
+    cells = [f"{k}:{x:.4f}" for k, x in zip(ks, grid.success_rate[1:, -1], strict=True)]
+    return {"success_by_k": ";".join(cells)}
+
+
+def _grid(budgets, ks) -> np.ndarray:
+    """[1 + len(ks), R]: the operating point, then each k in every round."""
+    sweep = [np.full_like(budgets, k) for k in ks]
+    return np.stack([budgets, *sweep])
+
+
+def _context(score: pipeline.Score, t0: float) -> dict:
+    r = score.row()
+    return {
+        "f1": r["f1"],
+        "bis": r["bis"],
+        "tau": score.tau.value,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def ours_rows(cfg, splits, out: Path, seed: int, methods, ks=(), log=print) -> dict[str, dict]:
+    """Train ours; {method: row} for ours / ours_ne (one τ, chosen with policy "ours") and
+    random_sharing (its own τ, chosen with policy "random"); `ks`: the bandwidth sweep."""
+    t0 = time.perf_counter()
+    ours = pipeline.fit("ours", cfg, splits, seed=seed, out=out)
+    emb = pipeline.embed(ours, cfg, splits, ["val", "test"])
+    log(f"    ours (seed {seed}): trained in {time.perf_counter() - t0:.0f} s")
+    taus = {"ours": pipeline.choose_tau(emb, cfg, seed=seed)}
+    rand_cfg = config_lib.update(cfg, "sharing", "policy", "random")
+    match_kw = coid_eval.match_options(cfg.eval.matcher, cfg.eval.scale)
+    budgets = pipeline.operating_point(cfg)
+    grid = _grid(budgets, ks)
+    rows = {}
+    for name in [m for m in OURS if m in methods]:
+        t1 = time.perf_counter()
+        pol = POLICY[name]
+        if pol == "random" and "random" not in taus:
+            taus["random"] = pipeline.choose_tau(emb, rand_cfg, seed=seed)
+        tau = taus["random" if pol == "random" else "ours"]
+        g = pose_eval.pose_grid(
+            splits["test"], emb.pairs["test"], grid, len(budgets), pol, tau.value,
+            seed=seed, k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, pair_batch=64, **match_kw,
+        )  # fmt: skip
+        score = pipeline.score(emb, cfg, policy=pol, seed=seed, tau=tau)
+        extra = _context(score, t1) | (_sweep(g, ks) if ks else {})
+        rows[name] = row_from_metrics(bpose.metrics_from_grid(g), extra)
+        log(f"    {name}: pose success {rows[name]['success_rate']:.3f} (tau {tau.value:.3f})")
+    return rows
+
+
+def baseline_row(name: str, cfg, splits, seed: int, args, ks=(), log=print) -> dict:
+    """Train baseline `name`, choose τ on val, pose and fusion on the test split (and the
+    bandwidth sweep over `ks`)."""
+    t0 = time.perf_counter()
+    b = pipeline.fit(name, cfg, splits, seed=seed, **C.fit_options(args))
+    tau = pipeline.choose_tau(b, cfg, splits, seed=seed)
+    budgets = pipeline.operating_point(cfg)
+    g = bpose.pose_grid(
+        b.module, b.params, b.cfg, splits["test"], _grid(budgets, ks), len(budgets), tau.value,
+        seed=seed, k_max=cfg.sharing.k_max,
+    )  # fmt: skip
+    score = pipeline.score(b, cfg, splits, seed=seed, tau=tau)
+    extra = _context(score, t0) | (_sweep(g, ks) if ks else {})
+    row = row_from_metrics(bpose.metrics_from_grid(g), extra)
+    log(f"    {name} (seed {seed}): {row['seconds']:.0f} s, pose success {row['success_rate']:.3f}")
+    return row
+
+
+def read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _f(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _mean(rows, key) -> float:
+    v = np.array([_f(r.get(key)) for r in rows])
+    return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+
+
+def _by_k(row) -> dict[int, float]:
+    cells = [c.split(":") for c in (row.get("success_by_k") or "").split(";") if c]
+    return {int(k): float(v) for k, v in cells}
+
+
+def _sweep_table(rows, methods) -> list[str]:
+    """Pose success after R rounds against k per round (rows with a sweep), per scenario."""
+    ks = sorted({k for r in rows for k in _by_k(r)})
+    if not ks:
+        return []
+    lines = ["## Pose success against the bandwidth (k nodes per round, after R rounds)", ""]
+    lines += ["| scenario | method | " + " | ".join(f"k = {k}" for k in ks) + " |"]
+    lines += ["|---" * (2 + len(ks)) + "|"]
+    for s in dict.fromkeys(r["scenario"] for r in rows):
+        for m in methods:
+            rs = [_by_k(r) for r in rows if r["scenario"] == s and r["method"] == m]
+            if any(rs):
+                cells = [C.mean_std([d.get(k, float("nan")) for d in rs]) for k in ks]
+                lines.append(f"| {s} | {m} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def markdown(rows: list[dict], methods, note: str) -> str:
+    lines = ["# Relative pose and fusion from the correspondences (issue 15)", "", note, ""]
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    targets = []
+    for s in scenarios:
+        lines += [f"## {s}", ""]
+        lines += ["| method | seeds | " + " | ".join(h for _, h in SHOWN) + " |"]
+        lines += ["|---" * (2 + len(SHOWN)) + "|"]
+        for m in methods:
+            rs = [r for r in rows if r["scenario"] == s and r["method"] == m]
+            if rs:
+                cells = [C.mean_std([_f(r.get(k)) for r in rs]) for k, _ in SHOWN]
+                lines.append(f"| {m} | {len(rs)} | " + " | ".join(cells) + " |")
+        lines.append("")
+        succ = {
+            m: _mean([r for r in rows if r["scenario"] == s and r["method"] == m], "success_rate")
+            for m in methods
+            if any(r["scenario"] == s and r["method"] == m for r in rows)
+        }
+        targets.append((s, succ))
+    lines += _sweep_table(rows, methods)
+    lines += ["## Targets (mean pose success over seeds)", ""]
+    lines += ["| scenario | ours | random sharing | ours / random (≥ 2) | best baseline | ahead |"]
+    lines += ["|---|---|---|---|---|---|"]
+    for s, succ in targets:
+        ours, rand = succ.get("ours", float("nan")), succ.get("random_sharing", float("nan"))
+        base = {m: v for m, v in succ.items() if m in pipeline.BASELINE_NAMES}
+        best = max(base, key=base.get) if base else None
+        ratio = ours / rand if rand > 0 else float("inf") if ours > 0 else float("nan")
+        ahead = "n/a" if best is None else ("yes" if ours > base[best] else "no")
+        cell = "–" if best is None else f"{best} {base[best]:.4f}"
+        lines.append(f"| {s} | {ours:.4f} | {rand:.4f} | {ratio:.2f} | {cell} | {ahead} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(out: Path, tag: str, rows, methods, note: str) -> None:
+    order = {m: i for i, m in enumerate(METHODS)}
+    rows = sorted(rows, key=lambda r: (r["scenario"], int(r["seed"]), order.get(r["method"], 99)))
+    C.write_csv(out / f"{tag}.csv", rows, list(FIELDS))
+    (out / f"{tag}.md").write_text(markdown(rows, [m for m in METHODS if m in methods], note))
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    cli.enable_compile_cache()
+    scenarios = args.scenarios.split(",")
+    methods = args.methods.split(",")
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise SystemExit(f"unknown methods {sorted(unknown)}; allowed: {', '.join(METHODS)}")
+    seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
+    ks = [int(k) for k in args.sweep_k.split(",") if k]
+    work, out = Path(args.work), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tag = args.tag or ("pose-quick" if args.quick else "pose")
+    rows = [] if args.fresh else read_rows(out / f"{tag}.csv")
+    have = {(r["scenario"], r["method"], int(r["seed"])) for r in rows}
+    t0, sizes = time.perf_counter(), None
+    cmd = " ".join(sys.argv[1:] if argv is None else argv)
+
+    def flush():
+        note = (
+            f"Command (last run): `python experiments/pose.py {cmd}`; its wall time "
+            f"{(time.perf_counter() - t0) / 60:.1f} min; sizes: {sizes}. Collaborator -> ego, "
+            f"k = 4 nodes per round, R = 3 rounds, after the last round; success = translation "
+            "error < 1 m and yaw error < 5° (no estimate = failure); medians over the pairs "
+            "with an estimate; mean ± std over training seeds; fusion counts per test pair."
+        )
+        write(out, tag, rows, methods, note)
+
+    for scen in scenarios:
+        cfg = C.scenario_config(scen, args, logs=work / "logs", cache=work / "cache")
+        if sizes is None:
+            sizes = C.describe(cfg, args)
+            print(f"{tag}: scenarios {scenarios}, methods {methods}, seeds {seeds}, {sizes}")
+        todo = [(m, s) for s in seeds for m in methods if (scen, m, s) not in have]
+        if not todo:
+            print(f"[{scen}] every row already in {tag}.csv")
+            continue
+        print(f"[{scen}] data ({time.perf_counter() - t0:.0f} s)")
+        splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
+        for seed in seeds:
+            mine = [m for m, s in todo if s == seed]
+            if set(mine) & set(OURS):
+                run = work / "runs" / tag / f"{scen}-s{seed}"
+                for name, r in ours_rows(cfg, splits, run, seed, mine, ks).items():
+                    rows.append({"scenario": scen, "method": name, "seed": seed, **r})
+                flush()
+            for name in [m for m in mine if m not in OURS]:
+                r = baseline_row(name, cfg, splits, seed, args, ks)
+                rows.append({"scenario": scen, "method": name, "seed": seed, **r})
+                flush()  # a long run that is stopped keeps every finished row
+    flush()
+    print((out / f"{tag}.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
