@@ -36,16 +36,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acoid_jax import cli, pipeline
+from acoid_jax import cli, coid_eval, embedding, eval_inputs, pipeline
 from acoid_jax import config as config_lib
-from acoid_jax import evaluate as eval_lib
 from acoid_jax.cli import UserError, enable_compile_cache, entry
 from acoid_jax.metrics import DIRECTIONS
 from acoid_jax.sharing import PairEmbeddings, budgets_from_bandwidth, synthetic_bandwidth
 from acoid_jax.sweep import make_trace_fn
 from acoid_jax.sweep_inputs import load_embeddings, parse_budgets, parse_policies
 
-DEFAULT_TAU = eval_lib.DEFAULT_TAU
+DEFAULT_TAU = coid_eval.DEFAULT_TAU
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -122,7 +121,7 @@ def _load_trace(spec: str, n_frames: int, seed: int) -> np.ndarray:
 
 def _metric_rows(s: pipeline.Score):
     policy, m, budgets = s.policy, s.metrics, s.budgets  # fields [K, R, 3], budgets [K, R]
-    num = eval_lib.json_number
+    num = coid_eval.json_number
     for bi in range(budgets.shape[0]):
         for r in range(budgets.shape[1]):
             for di, d in enumerate(DIRECTIONS):
@@ -254,7 +253,7 @@ def _choose(cfg, val: PairEmbeddings, seed: int, dustbin: float, src: str) -> fl
 
 def _sweep_options(cfg: config_lib.Config, dustbin: float) -> dict:
     """Keyword options of `make_sweep_fn` / `choose_tau` from the config."""
-    match = eval_lib.match_options(cfg.eval.matcher, cfg.eval.scale, dustbin)
+    match = coid_eval.match_options(cfg.eval.matcher, cfg.eval.scale, dustbin)
     return dict(k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, **match)
 
 
@@ -280,11 +279,11 @@ def _checkpoint_inputs(args, rest) -> dict:
     """--checkpoint/--data: params, config and splits loaded and checked (nothing run)."""
     if not args.data:
         raise ValueError("--checkpoint needs --data DATASET_FOLDER")
-    params, ck_cfg, meta = eval_lib.load_checkpoint(args.checkpoint)
+    params, ck_cfg, meta = eval_inputs.load_checkpoint(args.checkpoint)
     cfg = resolve_config(args, rest, ck_cfg)
     split, tau = cfg.eval.split, cfg.eval.tau
     names = [split] + (["val"] if tau is None else [])
-    splits, _ = eval_lib.load_eval_splits(args.data, names, meta, args.checkpoint)
+    splits, _ = eval_inputs.load_eval_splits(args.data, names, meta, args.checkpoint)
     data = splits[split]
     if args.trace:  # one pair per trace frame, in time order
         data = data.take(np.lexsort((np.asarray(data.step), np.asarray(data.run))))
@@ -331,7 +330,7 @@ def load_inputs(args, rest: Sequence[str] = ()) -> dict:
         raise UserError(str(e)) from None
     inp["policies"] = pols
     if "params" in inp:
-        embed = lambda d: eval_lib.embed_split(inp["params"], inp["model_cfg"], d, args.batch)  # noqa: E731
+        embed = lambda d: embedding.embed_split(inp["params"], inp["model_cfg"], d, args.batch)  # noqa: E731
         inp["pairs"] = embed(inp.pop("data"))
         if inp["val"] is not None:
             inp["val"] = embed(inp["val"])

@@ -32,7 +32,7 @@ CORE = {
         "graph nn model losses optim sharing matching metrics pose fusion sweep tracing".split()
     )
 }
-COMMANDS = {f"{ROOT}.{m}" for m in ("simulate", "dataset", "_sweep_cli")}
+COMMANDS = {f"{ROOT}.{m}" for m in ("simulate", "dataset", "_sweep_cli", "evaluate")}
 
 
 def _modules() -> dict[str, Path]:
@@ -154,7 +154,7 @@ def test_graph_sees_known_edges():
     assert "acoid_jax.sweep" in g["acoid_jax.coid_eval"]
     assert "acoid_jax.sweep_inputs" in g["acoid_jax.evaluate"]
     assert "acoid_jax.config_rules" in g["acoid_jax.config"]
-    assert "acoid_jax.evaluate" in g["acoid_jax._sweep_cli"]
+    assert "acoid_jax.eval_inputs" in g["acoid_jax._sweep_cli"]
     assert "acoid_jax._sweep_cli" not in g["acoid_jax.sweep"]  # only in its script block
     full = import_graph(deferred=True)
     assert all(g[m] <= full[m] for m in g)
