@@ -497,3 +497,69 @@ def _torch_bound(name: str, reference: dict[str, np.ndarray]) -> float:
     if name.endswith(".bias"):  # torch Linear: U(±1/sqrt(fan_in)) for the bias too
         w = reference[name[: -len("bias")] + "weight"]
     return 1.0 / math.sqrt(w.shape[1])  # fan_in of a [C_out, C_in] weight
+
+
+def _ref_batch_loss(ref, pairs, noise):
+    src, tgt = _to_pyg([p.collab for p in pairs]), _to_pyg([p.ego for p in pairs])
+    n_s = int(max(p.collab.mask[-1].sum() for p in pairs))
+    s0, sl = ref(src, tgt, _ref_noise(pairs, noise, n_s))
+    y = _ref_y(pairs)
+    return ref.loss(s0, y) + ref.loss(sl, y)
+
+
+@pytest.mark.parametrize("clip", [None, "below"])
+def test_adam_steps_agree_with_torch_adam(setup, clip):
+    """Two optimizer steps on copied weights and one batch: our `optim.adam` (what
+    `baselines.fit` trains with) moves every weight as `torch.optim.Adam` (the reference's
+    training loop) does. With a global-norm clip below the gradient norm, ours equals
+    torch's Adam after `clip_grad_norm_` and no longer the unclipped reference: the clip
+    (fit's default 10) is the one place the two update rules differ."""
+    from acoid_jax import optim
+
+    pairs, params, noise, _ = setup
+    batch = _stack(pairs)
+    key = jax.random.key(0)
+    lr = 1e-3
+
+    def batch_loss(p):
+        parts = jax.vmap(lambda pr, nz: dgmc.loss_parts(p, pr, CFG, key=key, noise=nz))(
+            batch, noise
+        )
+        return jnp.sum(parts[:, 0]) / jnp.sum(parts[:, 1])
+
+    grad_fn = jax.jit(jax.grad(batch_loss))
+    norm0 = float(optim.global_norm(grad_fn(params)))
+    max_norm = None if clip is None else 0.5 * norm0
+    opt = optim.adam(lr, clip_norm=max_norm)
+    ours, state = params, opt.init(params)
+    for _ in range(2):
+        updates, state = opt.update(grad_fn(ours), state, ours)
+        ours = optim.apply_updates(ours, updates)
+
+    def torch_run(clip_to):
+        ref = _reference(params).eval()
+        t_opt = torch.optim.Adam(ref.parameters(), lr=lr)
+        for _ in range(2):
+            t_opt.zero_grad()
+            _ref_batch_loss(ref, pairs, noise).backward()
+            if clip_to is not None:
+                torch.nn.utils.clip_grad_norm_(ref.parameters(), clip_to)
+            t_opt.step()
+        return {k: v.detach().numpy() for k, v in ref.named_parameters()}
+
+    start, after = _layout(params), _layout(ours)
+    same, plain = torch_run(max_norm), torch_run(None)
+    moved = 0.0
+    for name, ref_w in same.items():
+        if name in ZERO_GRAD:  # Adam's first steps are ±lr on rounding noise: both bounded
+            assert np.abs(after[name] - start[name]).max() <= 2 * lr + 1e-6, name
+            continue
+        _close(after[name], ref_w, f"{name} after 2 Adam steps")
+        moved = max(moved, float(np.abs(after[name] - start[name]).max()))
+    assert moved > 1.5 * lr  # two real steps were compared
+    gap = max(float(np.abs(after[n] - plain[n]).max()) for n in same if n not in ZERO_GRAD)
+    print(f"clip {max_norm} (|g| = {norm0:.3f}): max |ours - unclipped torch| {gap:.2e}")
+    if clip is None:
+        assert gap < 5e-5
+    else:  # the clipped second step is a different update
+        assert gap > 1e-4, gap

@@ -14,7 +14,8 @@ node, which is our column distribution over ego nodes for every received node).
 
 Agreement with the published code (rusty1s/deep-graph-matching-consensus on PyG's
 SplineConv) on copied weights is tested in tests/test_dgmc_reference.py; the defaults
-(init, test-time L, one training direction) are the reference's, see docs/baselines.md.
+(init, test-time L, one training direction) are the reference's; `nll_eps` trains its
+-log(S + eps) (no effect measured). See docs/baselines.md.
 
 Bandwidth: ψ1 of the collaborator runs on its whole current frame (it embeds locally and
 sends the embeddings of the query nodes); the consensus needs G_s's structure at the ego,
@@ -44,6 +45,7 @@ class Config:
     test_steps: int = 10  # ... in evaluation (DGMC's examples: the same 10)
     both_directions: bool = False  # also train ego->col (the reference: source->target only)
     init: str = "pyg"  # "pyg": PyG SplineConv / torch Linear draws (reference); "glorot"
+    nll_eps: float = 0.0  # > 0: NLL = -log(S + eps) as the reference (1e-8); 0: exact
 
 
 def init(key: Array, cfg: Config, feat_dim: int) -> dict:
@@ -130,7 +132,10 @@ def _nll_sum(s0: Array, sl: Array, tgt_mask: Array, corr: Array, cfg: Config) ->
     [O_t, O_s], truth corr [O_t, O_s] (DGMC's `loss(S_0) + loss(S_L)` before the mean)."""
 
     def nll(logits):
-        return -jnp.sum(jnp.where(corr, common.column_log_probs(logits, tgt_mask), 0.0))
+        log_p = common.column_log_probs(logits, tgt_mask)
+        if cfg.nll_eps > 0:  # the reference's -log(S + EPS): no gradient once S << EPS
+            log_p = jnp.log(jnp.exp(log_p) + cfg.nll_eps)
+        return -jnp.sum(jnp.where(corr, log_p, 0.0))
 
     return nll(s0) + nll(sl) if cfg.train_steps > 0 else nll(s0)
 
