@@ -133,7 +133,7 @@ def ours_rows(cfg, splits, out: Path, seed: int, methods, ks=(), log=print) -> d
     grid = _grid(budgets, ks)
     rows = {}
     for name in [m for m in OURS if m in methods]:
-        t1 = time.perf_counter()
+        t1 = t0 if not rows else time.perf_counter()  # the first row carries the training
         pol = POLICY[name]
         if pol == "random" and "random" not in taus:
             taus["random"] = pipeline.choose_tau(emb, rand_cfg, seed=seed)
@@ -179,6 +179,10 @@ def _f(x) -> float:
         return float(x)
     except (TypeError, ValueError):
         return float("nan")
+
+
+def _total_minutes(rows) -> float:
+    return float(np.nansum([_f(r.get("seconds")) for r in rows])) / 60
 
 
 def _mean(rows, key) -> float:
@@ -244,8 +248,17 @@ def markdown(rows: list[dict], methods, note: str) -> str:
 
 
 def write(out: Path, tag: str, rows, methods, note: str) -> None:
-    order = {m: i for i, m in enumerate(METHODS)}
-    rows = sorted(rows, key=lambda r: (r["scenario"], int(r["seed"]), order.get(r["method"], 99)))
+    order = {m: i for i, m in enumerate(METHODS)} | {s: i for i, s in enumerate(SCENARIOS)}
+
+    def key(r):
+        return (
+            order.get(r["scenario"], 99),
+            r["scenario"],
+            int(r["seed"]),
+            order.get(r["method"], 99),
+        )
+
+    rows = sorted(rows, key=key)
     C.write_csv(out / f"{tag}.csv", rows, list(FIELDS))
     (out / f"{tag}.md").write_text(markdown(rows, [m for m in METHODS if m in methods], note))
 
@@ -268,10 +281,15 @@ def main(argv=None) -> int:
     t0, sizes = time.perf_counter(), None
     cmd = " ".join(sys.argv[1:] if argv is None else argv)
 
+    computed = [0]
+
     def flush():
         note = (
             f"Command (last run): `python experiments/pose.py {cmd}`; its wall time "
-            f"{(time.perf_counter() - t0) / 60:.1f} min; sizes: {sizes}. Collaborator -> ego, "
+            f"{(time.perf_counter() - t0) / 60:.1f} min ({computed[0]} rows computed, the rest "
+            f"kept from the CSV); every row's own time summed (the `seconds` column; ours' "
+            f"training counted in its first row): {_total_minutes(rows):.1f} min; sizes: "
+            f"{sizes}. Collaborator -> ego, "
             f"k = 4 nodes per round, R = 3 rounds, after the last round; success = translation "
             "error < 1 m and yaw error < 5° (no estimate = failure); medians over the pairs "
             "with an estimate; mean ± std over training seeds; fusion counts per test pair."
@@ -295,10 +313,12 @@ def main(argv=None) -> int:
                 run = work / "runs" / tag / f"{scen}-s{seed}"
                 for name, r in ours_rows(cfg, splits, run, seed, mine, ks).items():
                     rows.append({"scenario": scen, "method": name, "seed": seed, **r})
+                    computed[0] += 1
                 flush()
             for name in [m for m in mine if m not in OURS]:
                 r = baseline_row(name, cfg, splits, seed, args, ks)
                 rows.append({"scenario": scen, "method": name, "seed": seed, **r})
+                computed[0] += 1
                 flush()  # a long run that is stopped keeps every finished row
     flush()
     print((out / f"{tag}.md").read_text())
