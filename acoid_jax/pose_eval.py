@@ -127,8 +127,16 @@ def pose_inputs(data: data_lib.PairData) -> PoseInputs:
 
 def _pair_round(pair, inp, received, key, tau, opts: PoseOptions, match_kw) -> PairPose:
     """One pair after one round: received [O] the collaborator nodes the ego holds."""
-    ego, col = pair.ego, pair.col
-    m = match(ego.m, ego.mask, col.m, received, tau, **match_kw)  # collaborator -> ego
+    m = match(pair.ego.m, pair.ego.mask, pair.col.m, received, tau, **match_kw)  # col -> ego
+    return pose_from_match(pair, inp, received, m, key, opts)
+
+
+def pose_from_match(
+    emb: PairEmbeddings, inp: PoseInputs, received, m, key, opts: PoseOptions
+) -> PairPose:
+    """One pair, one round, from a collaborator -> ego match `m` of the `received [O]`
+    nodes by any matcher (ours, a baseline): correspondences, RANSAC, pose error, fused
+    list and quality. `emb`: masks and ids only; `inp`: one pair's `PoseInputs`."""
     corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
     est = ransac_2d(
         corr.src,
@@ -142,15 +150,9 @@ def _pair_round(pair, inp, received, key, tau, opts: PoseOptions, match_kw) -> P
     true = relative_pose(inp.ego_pose, inp.col_pose)
     t_err, yaw_err = pose_error(est.pose, true)
     m_fuse = m._replace(matched=m.matched & est.inliers) if opts.inliers_only else m
-    fused = fuse(inp.ego_pos, ego.mask, inp.col_pos, received, m_fuse, est.pose)
-    q = fusion_quality(
-        fused,
-        inp.ego_pos,
-        ego.obj,
-        col.obj,
-        col_ref=apply(true, inp.col_pos),
-        gain_m=opts.gain_m,
-    )
+    fused = fuse(inp.ego_pos, emb.ego.mask, inp.col_pos, received, m_fuse, est.pose)
+    ref, obj = apply(true, inp.col_pos), (emb.ego.obj, emb.col.obj)
+    q = fusion_quality(fused, inp.ego_pos, *obj, col_ref=ref, gain_m=opts.gain_m)
     n_corr = corr.valid.sum(dtype=jnp.int32)
     return PairPose(t_err, yaw_err, est.ok, n_corr, est.n_inliers, q)
 

@@ -29,15 +29,9 @@ from acoid_jax import data as data_lib
 from acoid_jax import sharing, tracing
 from acoid_jax.baselines.protocol import _match, _static_key, _stub_embeddings, _tau
 from acoid_jax.batching import padded_chunks
-from acoid_jax.fusion import fuse, fusion_quality
 from acoid_jax.graph import Pair
 from acoid_jax.pose import (
-    apply,
-    correspondences_from_match,
-    pose_error,
     pose_summary,
-    ransac_2d,
-    relative_pose,
 )
 from acoid_jax.pose_eval import (
     FUSION_SUMS,
@@ -45,43 +39,11 @@ from acoid_jax.pose_eval import (
     PoseGrid,
     PoseInputs,
     PoseOptions,
+    pose_from_match,
     pose_inputs,
 )
-from acoid_jax.sharing import PairEmbeddings
 
 # --------------------------------------------------------------------------- device
-
-
-def pose_from_match(
-    emb: PairEmbeddings, inp: PoseInputs, received, m, key, opts: PoseOptions
-) -> PairPose:
-    """One pair, one round, from the collaborator -> ego match `m` of the `received [O]`
-    collaborator nodes: correspondences, RANSAC, pose error, fused list and its quality.
-    `emb` gives the masks and ids only; `inp` is one pair's `PoseInputs` (no P axis).
-    (The same steps as `pose_eval._pair_round` after its `matching.match`.)"""
-    corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
-    est = ransac_2d(
-        corr.src,
-        corr.dst,
-        corr.valid,
-        key,
-        iters=opts.iters,
-        inlier_m=opts.inlier_m,
-        min_inliers=opts.min_inliers,
-    )
-    true = relative_pose(inp.ego_pose, inp.col_pose)
-    t_err, yaw_err = pose_error(est.pose, true)
-    m_fuse = m._replace(matched=m.matched & est.inliers) if opts.inliers_only else m
-    fused = fuse(inp.ego_pos, emb.ego.mask, inp.col_pos, received, m_fuse, est.pose)
-    q = fusion_quality(
-        fused,
-        inp.ego_pos,
-        emb.ego.obj,
-        emb.col.obj,
-        col_ref=apply(true, inp.col_pos),
-        gain_m=opts.gain_m,
-    )
-    return PairPose(t_err, yaw_err, est.ok, corr.valid.sum(dtype=jnp.int32), est.n_inliers, q)
 
 
 def pair_pose(
