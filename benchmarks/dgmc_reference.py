@@ -60,6 +60,7 @@ from acoid_jax import baselines  # noqa: E402
 from acoid_jax.baselines import common, dgmc, gcn_gm  # noqa: E402
 from acoid_jax.data import load_split  # noqa: E402
 from acoid_jax.graph import Pair, STGraph  # noqa: E402
+from benchmarks.torch_spline import spline_basis, spline_weighting  # noqa: E402
 
 # ----------------------------------------------------------------------------------
 # Data in both formats.
@@ -154,43 +155,12 @@ def import_reference(src: str | None):
     import torch_geometric.nn.conv.spline_conv as pyg_spline
 
     if pyg_spline.spline_basis is None:
-        pyg_spline.spline_basis, pyg_spline.spline_weighting = _spline_basis, _spline_weighting
+        pyg_spline.spline_basis, pyg_spline.spline_weighting = spline_basis, spline_weighting
     from dgmc import DGMC
     from dgmc.models import SplineCNN
 
     del torch
     return DGMC, SplineCNN
-
-
-def _spline_basis(pseudo, kernel_size, is_open_spline, degree):
-    """torch-spline-conv's degree-1 basis: (basis [E, 2^D], weight_index [E, 2^D])."""
-    import torch
-
-    assert degree == 1
-    e, dims = pseudo.shape
-    s = torch.arange(2**dims)
-    basis = torch.ones(e, 2**dims, dtype=pseudo.dtype)
-    index = torch.zeros(e, 2**dims, dtype=torch.long)
-    offset = 1
-    for d in range(dims):
-        k = int(kernel_size[d])
-        v = pseudo[:, d] * (k - int(is_open_spline[d]))
-        lo = torch.floor(v)
-        frac = (v - lo)[:, None]
-        bit = ((s >> d) & 1)[None, :]
-        index = index + ((lo.long()[:, None] + bit) % k) * offset
-        basis = basis * torch.where(bit == 1, frac, 1.0 - frac)
-        offset *= k
-    return basis, index
-
-
-def _spline_weighting(x, weight, basis, weight_index):
-    """out[e] = Σ_s basis[e, s] x[e] W[weight_index[e, s]], via a dense [E, K] basis."""
-    k, c_in, c_out = weight.shape
-    dense = basis.new_zeros(x.shape[0], k).scatter_add_(1, weight_index, basis)
-    return (dense[:, :, None] * x[:, None, :]).reshape(x.shape[0], k * c_in) @ weight.reshape(
-        k * c_in, c_out
-    )
 
 
 def build_reference(DGMC, SplineCNN, cfg: dgmc.Config, feat_dim: int, seed: int):

@@ -37,6 +37,7 @@ from torch_geometric.utils import to_dense_batch  # noqa: E402
 
 from acoid_jax.baselines import common, dgmc, gcn_gm  # noqa: E402
 from acoid_jax.graph import Pair, STGraph  # noqa: E402
+from benchmarks.torch_spline import spline_basis, spline_weighting  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:We do not recommend using the non-optimized CPU")
 
@@ -48,47 +49,12 @@ EPS = 1e-8  # the reference's loss: -log(S + EPS)
 RTOL, ATOL = 1e-4, 1e-5
 
 
-# ----------------------------------------------------------------------------------
-# The degree-1 spline kernel (torch-spline-conv's definition), in plain torch.
-
-
-def _spline_basis(pseudo, kernel_size, is_open_spline, degree):
-    """[E, D] pseudo in [0, 1] -> (basis [E, 2^D], weight_index [E, 2^D]).
-
-    Per dimension d: v = u_d (k_d - 1) on an open spline, u_d k_d on a closed one; the
-    corner s of the cell takes knot (floor(v) + s_d) mod k_d with weight 1 - frac(v)
-    (s_d = 0) or frac(v) (s_d = 1), s_d the d-th bit of s; the basis is the product over
-    d, the kernel index Σ_d i_d Π_{d' < d} k_{d'} (dimension 0 fastest).
-    """
-    assert degree == 1, "only degree-1 splines are re-implemented here"
-    e, dims = pseudo.shape
-    s = torch.arange(2**dims)
-    basis = torch.ones(e, 2**dims, dtype=pseudo.dtype)
-    index = torch.zeros(e, 2**dims, dtype=torch.long)
-    offset = 1
-    for d in range(dims):
-        k = int(kernel_size[d])
-        v = pseudo[:, d] * (k - int(is_open_spline[d]))
-        lo = torch.floor(v)
-        frac = (v - lo)[:, None]
-        bit = ((s >> d) & 1)[None, :]
-        index = index + ((lo.long()[:, None] + bit) % k) * offset
-        basis = basis * torch.where(bit == 1, frac, 1.0 - frac)
-        offset *= k
-    return basis, index
-
-
-def _spline_weighting(x, weight, basis, weight_index):
-    """out[e] = Σ_s basis[e, s] x[e] W[weight_index[e, s]]: [E, C_in] -> [E, C_out]."""
-    return torch.einsum("es,ei,esio->eo", basis, x, weight[weight_index])
-
-
 @pytest.fixture(scope="module", autouse=True)
 def spline_kernel():
     """PyG's compiled spline kernel, or the pure-torch one where none is installed."""
     compiled = pyg_spline.spline_basis is not None
     if not compiled:
-        pyg_spline.spline_basis, pyg_spline.spline_weighting = _spline_basis, _spline_weighting
+        pyg_spline.spline_basis, pyg_spline.spline_weighting = spline_basis, spline_weighting
     yield compiled
     if not compiled:
         pyg_spline.spline_basis = pyg_spline.spline_weighting = None
@@ -99,20 +65,20 @@ def test_pure_torch_spline_kernel_follows_the_definition(spline_kernel):
     # u = (0.3, 0.8): open v0 = 1.2 (knots 1, 2), closed v1 = 3.2 (knots 3, 0 = 4 mod 4)
     # u = (1.0, 0.0): open v0 = 4 (knot 4, next wraps to 0 with weight 0), v1 = 0
     pseudo = torch.tensor([[0.3, 0.8], [1.0, 0.0]], dtype=torch.float64)
-    basis, index = _spline_basis(pseudo, ks, opened, 1)
+    basis, index = spline_basis(pseudo, ks, opened, 1)
     want_b = [[0.8 * 0.8, 0.2 * 0.8, 0.8 * 0.2, 0.2 * 0.2], [1.0, 0.0, 0.0, 0.0]]
     want_i = [[1 + 3 * 5, 2 + 3 * 5, 1 + 0 * 5, 2 + 0 * 5], [4, 0, 4 + 5, 0 + 5]]
     np.testing.assert_allclose(basis.numpy(), want_b, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(index.numpy(), want_i)
     x = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64)
     w = torch.arange(20 * 2 * 1, dtype=torch.float64).reshape(20, 2, 1)
-    out = _spline_weighting(x, w, basis, index)
+    out = spline_weighting(x, w, basis, index)
     want = [sum(b * (x[e] @ w[i]) for b, i in zip(basis[e], index[e], strict=True)) for e in (0, 1)]
     np.testing.assert_allclose(out.numpy(), torch.stack(want).numpy(), rtol=1e-12)
     if spline_kernel:  # the compiled kernel installed: ours must agree with it
-        from pyg_lib.ops import spline_basis
+        from pyg_lib.ops import spline_basis as compiled_basis
 
-        b2, i2 = spline_basis(pseudo, ks, opened, 1)
+        b2, i2 = compiled_basis(pseudo, ks, opened, 1)
         np.testing.assert_allclose(b2.numpy(), basis.numpy(), rtol=1e-12)
         np.testing.assert_array_equal(i2.numpy(), index.numpy())
 
