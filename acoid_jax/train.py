@@ -26,8 +26,6 @@ from acoid_jax.training import (  # noqa: F401 (the library part of this command
     Counts,
     StepOut,
     TrainResult,
-    _eval_program,
-    _keep_metrics,
     _meta,
     as_pairs,
     batch_gradient,

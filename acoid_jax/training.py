@@ -187,9 +187,6 @@ def _meta(cfg: config_lib.Config, step: int, manifest_hash: str, feat_dim: int) 
     }
 
 
-_keep_metrics = stepper_lib.keep_metrics  # old name (tests)
-
-
 def check_resume(cfg: config_lib.Config, out: Path, feat_dim: int | None = None) -> dict:
     """The meta of `out`/checkpoint.npz if it can resume `cfg` (same [model] config, old
     checkpoints' configs read as evaluation reads them, `migrate.config`, and, when given,

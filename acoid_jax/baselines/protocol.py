@@ -172,12 +172,6 @@ def _take(tree, index: np.ndarray):
     return jax.tree_util.tree_map(lambda a: a[index], tree)
 
 
-def _chunks(pairs, n: int, batch: int):
-    """(the pytree's rows of a `batching.padded_chunks` chunk, its real mask [batch])."""
-    for c in padded_chunks(n, batch):
-        yield _take(pairs, c.index), c.real
-
-
 def _tau(tau) -> jax.Array:
     """τ as a traced scalar of JAX's default float (float32 unless x64), as a Python float
     constant was; `_match` casts it to the probabilities' dtype."""
