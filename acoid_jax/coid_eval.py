@@ -1,9 +1,9 @@
 """The CoID metrics of an evaluation at one operating point (budget per round × rounds).
 
-* `report(cfg, params, splits)` -> a JSON-able dict: per-policy metrics on the evaluated
-  split, the τ used (chosen on the validation split unless configured), diagnostics, the
-  learning-free references scored by the same protocol, and a Markdown `table`;
-* `report_from_pairs(cfg, pairs)`: the same from embeddings already computed;
+* `report_from_pairs(cfg, pairs)` -> a JSON-able dict: per-policy metrics of embeddings
+  on the evaluated split, the τ used (chosen on validation embeddings unless
+  configured) and a Markdown `table` (`acoid_jax.eval_report.report` builds the whole
+  report of a trained model, references included, on top of it);
 * `choose_tau`, `sweep_metrics` (with `evaluate_pairs`, its JSON form): the two jitted
   steps under them (`sweep.py`'s programs, cached per option set so every call with the
   same shapes reuses one compilation), which `acoid_jax.pipeline` scores every
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -27,12 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import config as config_lib
-from acoid_jax import data as data_lib
-from acoid_jax import diagnostics
-from acoid_jax.embedding import embed_split
 from acoid_jax.matching import ThresholdChoice
 from acoid_jax.metrics import DIRECTIONS, Metrics
-from acoid_jax.report_tables import comparison_table, table
+from acoid_jax.report_tables import table
 from acoid_jax.sharing import LAMBDA, POLICIES, PairEmbeddings, budgets_from_list
 from acoid_jax.sweep import make_sweep_fn, validation_threshold
 from acoid_jax.sweep_inputs import parse_budgets
@@ -204,77 +201,3 @@ def report_from_pairs(
     }
     doc["table"] = table(doc)
     return doc
-
-
-def report(
-    cfg: config_lib.Config,
-    params,
-    splits: Mapping[str, data_lib.PairData],
-    *,
-    budgets=None,
-    policies: Sequence[str] = POLICIES,
-    seed: int = 0,
-    batch: int = 64,
-    scale: float | None = None,
-    dustbin: float = 1.0,
-    references: bool = True,
-) -> dict:
-    """CoID metrics of a trained model on `splits[cfg.eval.split]` (default "test").
-
-    τ: `cfg.eval.tau`, or (None) the best pooled F1 on the "val" split (the "train" split
-    when there is no val split) at the same operating point with `cfg.sharing.policy`;
-    that one τ is used for every policy (the matcher is fixed; only the sharing policy
-    varies). Operating point: `cfg.sharing.budget` nodes × `cfg.sharing.rounds` rounds, or
-    a per-round `budgets` list. Matcher `cfg.eval.matcher`.
-
-    Returns a JSON-able dict: split, pairs, budgets, rounds, matcher, tau, tau_source
-    ("val", "train" or "config"), tau_f1, tau_policy, seed, policies {policy: {col_to_ego,
-    ego_to_col, both: {precision, recall, f1, bis, covis_precision, covis_recall,
-    sent_per_pair}, bytes_per_pair, f1_by_rounds}}, config, "diagnostics" {node_acc,
-    retrieval_auc}, and "table" (Markdown). With `references` (default) also "references"
-    {kind: {tau, tau_source, tau_f1, policies, diagnostics}} for the learning-free
-    references of `acoid_jax.diagnostics` (raw appearance, its temporal mean), scored by
-    the same protocol with their own τ, and "comparison" (Markdown, also appended to the
-    table) ending in a verdict line.
-    """
-    split = cfg.eval.split
-    if split not in splits:
-        raise ValueError(f"evaluation split {split!r} not given (have: {', '.join(splits)})")
-    val_pairs, val_name = None, "val"
-    if cfg.eval.tau is None:
-        val_name = next((s for s in ("val", "train") if s in splits and splits[s].size), None)
-        if val_name is None:
-            raise ValueError("no val (or train) split to choose tau on; set eval.tau")
-        val_pairs = embed_split(params, cfg.model, splits[val_name], batch)
-    if val_pairs is not None and val_name == split:
-        pairs = val_pairs  # evaluating on the split τ was chosen on (in-sample)
-    else:
-        pairs = embed_split(params, cfg.model, splits[split], batch)
-    kw = dict(budgets=budgets, seed=seed, scale=scale, dustbin=dustbin)
-    doc = report_from_pairs(
-        cfg, pairs, val_pairs=val_pairs, val_name=val_name, policies=policies, **kw
-    )
-    doc["diagnostics"] = diagnostics.diagnose(pairs)
-    if references:
-        doc["references"] = {
-            kind: reference_report(cfg, splits, kind, split, val_name, **kw)
-            for kind in diagnostics.REFERENCES
-        }
-        doc["comparison"] = comparison_table(doc)
-        doc["table"] += "\n\n" + doc["comparison"]
-    return doc
-
-
-def reference_report(cfg, splits, kind: str, split: str, val_name: str | None, **kw) -> dict:
-    """A learning-free reference (`diagnostics.REFERENCES`) scored like the model: τ on
-    `val_name` (unless cfg.eval.tau), the policy cfg.sharing.policy, diagnostics on `split`."""
-    feats = cfg.data.features
-    pairs = diagnostics.reference_embeddings(splits[split], kind, feats)
-    val = None
-    if cfg.eval.tau is None and val_name is not None:
-        val = diagnostics.reference_embeddings(splits[val_name], kind, feats)
-    r = report_from_pairs(
-        cfg, pairs, val_pairs=val, val_name=val_name or "val", policies=[cfg.sharing.policy], **kw
-    )
-    keep = ("tau", "tau_source", "tau_f1", "policies")
-    return {k: r[k] for k in keep} | {"diagnostics": diagnostics.diagnose(pairs)}

@@ -31,7 +31,7 @@ import numpy as np
 
 from acoid_jax import npzmap
 from acoid_jax.config import Config, DataConfig
-from acoid_jax.graph import Detections, STGraph, slot_window, stack_graphs
+from acoid_jax.graph import Detections, Pair, STGraph, slot_window, stack_graphs
 from acoid_jax.log_pairs import (  # noqa: F401 (the features: re-exported)
     Counts,
     feature_dim,
@@ -46,8 +46,10 @@ class DataError(Exception):
 
 
 class PairData(NamedTuple):
-    """A batch of pairs (NumPy or JAX), leading axis P; a loaded split's arrays may be
-    read-only memory maps (`take` copies the rows it picks).
+    """A batch of pairs (NumPy or JAX), leading axis P: a `graph.Pair` (`.pair`, what
+    every model and baseline reads) plus where each pair comes from and the vehicles'
+    poses; a loaded split's arrays may be read-only memory maps (`take` copies the rows
+    it picks).
 
     ego, collab: STGraph with feat [P, T, O, F], pos [P, T, O, 3], mask [P, T, O], obj [P, T, O]
     run:  [P] int32  simulation seed the pair comes from
@@ -63,6 +65,11 @@ class PairData(NamedTuple):
     step: np.ndarray
     ego_pose: np.ndarray | None = None
     col_pose: np.ndarray | None = None
+
+    @property
+    def pair(self) -> Pair:
+        """The model's input: the two graphs (`graph.Pair`), without the provenance."""
+        return Pair(self.ego, self.collab)
 
     @property
     def size(self) -> int:

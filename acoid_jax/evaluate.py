@@ -39,8 +39,6 @@ from acoid_jax.coid_eval import (  # noqa: F401 (the rest: re-exported for old c
     evaluate_pairs,
     json_number,
     match_options,
-    reference_report,
-    report,
     report_from_pairs,
     round_budgets,
 )
@@ -51,6 +49,7 @@ from acoid_jax.eval_inputs import (  # noqa: F401 (CHECKPOINT_NAME, load_splits:
     load_eval_splits,
     load_splits,
 )
+from acoid_jax.eval_report import reference_report, report  # noqa: F401 (re-export)
 from acoid_jax.report_tables import (  # noqa: F401 (all but pose_table: old callers)
     COMPARED,
     _fmt,

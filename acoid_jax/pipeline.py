@@ -36,7 +36,6 @@ from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
 from acoid_jax.embedding import embed_split
-from acoid_jax.graph import Pair
 from acoid_jax.metrics import DIRECTIONS, Metrics
 from acoid_jax.sharing import PairEmbeddings
 
@@ -241,7 +240,7 @@ def choose_tau(
             method.module,
             method.params,
             method.cfg,
-            Pair(pairs.ego, pairs.collab),
+            pairs.pair,
             point,
             seed=seed + 1,
             k_max=cfg.sharing.k_max,
@@ -286,7 +285,7 @@ def score(
         met = _baseline_metrics(method, cfg, test, rows, tau.value, seed)
         policy, diag = "random", {}
         if diagnose:  # no budget, no τ; protocol.node_accuracy's own key
-            pairs = Pair(test.ego, test.collab)
+            pairs = test.pair
             diag["node_acc"] = protocol.node_accuracy(
                 method.module, method.params, method.cfg, pairs
             )
@@ -308,7 +307,7 @@ def score(
 
 def _baseline_metrics(method: Baseline, cfg, data, rows: np.ndarray, tau: float, seed: int):
     """Metrics [K, R, 3] of a baseline at every row of `rows [K, R]`, random query nodes."""
-    pairs = Pair(data.ego, data.collab)
+    pairs = data.pair
     out = [
         protocol.evaluate(
             method.module,

@@ -16,6 +16,7 @@ resumed run draws the same dropout / noise as an uninterrupted one.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -32,7 +33,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from acoid_jax import checkpoint, optim, progress
+from acoid_jax import checkpoint, optim, progress, tracing
 from acoid_jax.graph import Pair
 
 CHECKPOINT = "checkpoint.npz"
@@ -81,12 +82,19 @@ def batch_gradient(objective: Objective, params, pairs: Pair, key, microbatch: i
     return jax.tree_util.tree_map(lambda g: g / c, grads), loss / c, aux
 
 
+_STEPPERS = itertools.count()  # numbers the steppers' trace keys
+
+
 class Stepper(NamedTuple):
     step: Any  # jitted (params, state, pairs[, key]) -> (params, state, loss, aux)
-    traces: dict  # {"step": n}: traces of the step function so far
+    trace_key: tuple  # its key in the `tracing` registry: ("stepper", n), one per stepper
     batch_sharding: NamedSharding
     replicated: NamedSharding
     keyed: bool  # the step takes a key (else the objective is called with key=None)
+
+    def n_traces(self) -> int:
+        """Traces of the step function so far (1 after the first call: no retrace)."""
+        return tracing.traces(self.trace_key)
 
 
 def make_stepper(
@@ -102,10 +110,10 @@ def make_stepper(
     (params, state, pairs) and the objective gets key=None."""
     mesh = mesh or data_mesh()
     batch_sh, repl = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
-    traces = {"step": 0}
+    trace_key = ("stepper", next(_STEPPERS))
 
     def step(params, state, pairs, key=None):
-        traces["step"] += 1
+        tracing.count(trace_key)
         grads, loss, aux = batch_gradient(objective, params, pairs, key, microbatch)
         updates, state = opt.update(grads, state, params)
         return optim.apply_updates(params, updates), state, loss, aux
@@ -114,7 +122,7 @@ def make_stepper(
     shardings = (repl, repl, batch_sh, repl) if keyed else (repl, repl, batch_sh)
     fn = step if keyed else (lambda params, state, pairs: step(params, state, pairs))
     step_jit = jax.jit(fn, in_shardings=shardings, out_shardings=repl)
-    return Stepper(step_jit, traces, batch_sh, repl, keyed)
+    return Stepper(step_jit, trace_key, batch_sh, repl, keyed)
 
 
 # ----------------------------------------------------------------------------------
@@ -212,8 +220,8 @@ def fit(
             print(f"error: loss is {value} at step {step + 1}; stopping.{where}", file=sys.stderr)
             break
         params, opt_state = new_params, new_state
-        if stepper.traces["step"] > 1:
-            raise RuntimeError(f"train step retraced ({stepper.traces['step']} traces)")
+        if stepper.n_traces() > 1:
+            raise RuntimeError(f"train step retraced ({stepper.n_traces()} traces)")
         done = step + 1
         seen += int(jax.tree_util.tree_leaves(pairs)[0].shape[0])
         row = {"step": done, "loss": value} | (summarize(aux) if summarize else {})

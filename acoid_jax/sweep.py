@@ -20,7 +20,6 @@ file runs as a script, so imports run one way: core <- library <- commands):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -269,13 +268,7 @@ def validation_threshold(pairs, budgets, policy, key, taus=None, **kw) -> Thresh
     return choose_threshold(prob, correct, n_gt, taus)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """The sweep command, for callers that still reach it here; it lives in
-    `acoid_jax._sweep_cli.main` (imported on call, so no import-time cycle)."""
-    from acoid_jax._sweep_cli import main as cli_main
+if __name__ == "__main__":  # `python -m acoid_jax.sweep`: the command lives in _sweep_cli
+    from acoid_jax._sweep_cli import main
 
-    return cli_main(argv)
-
-
-if __name__ == "__main__":
     raise SystemExit(main())

@@ -172,9 +172,9 @@ def write_learning_curve(out: Path, cfg: config_lib.Config, val_data) -> Path | 
 
 def final_report(cfg: config_lib.Config, params, splits: dict) -> dict:
     """Metrics on the test split: CoID (P/R/F1/BIS) with the sharing protocol."""
-    from acoid_jax import coid_eval
+    from acoid_jax import eval_report
 
-    return coid_eval.report(cfg, params, splits)
+    return eval_report.report(cfg, params, splits)
 
 
 def default_config() -> config_lib.Config:

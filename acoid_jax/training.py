@@ -143,7 +143,7 @@ def batch_indices(n: int, batch: int, step: int, seed: int) -> np.ndarray:
 
 
 def as_pairs(d: data_lib.PairData, sharding=None) -> graph_lib.Pair:
-    pair = graph_lib.Pair(d.ego, d.collab)
+    pair = d.pair
     return jax.device_put(pair, sharding) if sharding is not None else pair
 
 

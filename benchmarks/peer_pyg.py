@@ -424,7 +424,7 @@ def check_agreement(
     """
     torch, _ = _require_torch()
     pairs_d = synthetic_pairs(n, window=window, slots=slots, feat_dim=feat_dim, seed=seed)
-    pairs = graph_lib.Pair(pairs_d.ego, pairs_d.collab)
+    pairs = pairs_d.pair
     params = init_params(jax.random.key(seed), cfg, feat_dim)
     net = build_peer(cfg, feat_dim)
     copy_weights(params, net)
@@ -511,7 +511,7 @@ def bench(batches, threads: int, min_time: float, min_reps: int, train_batches) 
         _print_row(rows[-1])
     for b in train_batches:
         d = big.take(np.arange(b))
-        pairs = graph_lib.Pair(d.ego, d.collab)
+        pairs = d.pair
         t0 = time.perf_counter()
         data, lab = to_pyg(_both_sides(pairs), cfg.distance_scale), labels(pairs)
         conv_s = time.perf_counter() - t0

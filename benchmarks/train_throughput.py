@@ -93,7 +93,7 @@ def bench_point(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: floa
     step = _point(stepper.step, (params, state, pairs), batch, min_time)
     # The jitted step (called as training calls it) must not retrace on a new batch.
     jax.block_until_ready(stepper.step(params, state, pairs))
-    traces_before = stepper.traces["step"]
+    traces_before = stepper.n_traces()
     jax.block_until_ready(stepper.step(params, state, pairs_batch(batch, seed=1)))
     return {
         "batch": batch,
@@ -107,7 +107,7 @@ def bench_point(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: floa
         "train_mflop_per_pair": step["mflop_per_item"],
         "train_gflop_per_s": step["gflop_per_s"],
         "train_compile_s": step["compile_s"],
-        "train_retraces_after_first": stepper.traces["step"] - traces_before,
+        "train_retraces_after_first": stepper.n_traces() - traces_before,
     }
 
 

@@ -30,7 +30,6 @@ from acoid_jax import cli, pipeline
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
-from acoid_jax.graph import Pair
 
 RESULTS = Path(__file__).resolve().parent / "results"
 METHODS = ("ours", "ours_ne", "gcn_gm", "dgmc", "bdgm")
@@ -191,7 +190,7 @@ def baseline_row(name: str, cfg, splits, seed: int, args, *, log=print) -> dict:
     fitted = pipeline.fit(name, cfg, splits, seed=seed, **fit_options(args))
     s = pipeline.score(fitted, cfg, splits, seed=seed)
     row = s.row()  # with the node accuracy (no budget) ours and the references report
-    val = Pair(splits["val"].ego, splits["val"].collab)
+    val = splits["val"].pair
     row["val_node_acc"] = protocol.node_accuracy(fitted.module, fitted.params, fitted.cfg, val)
     log(f"    {name} (seed {seed}): {time.perf_counter() - t0:.0f} s, tau={s.tau.value:.3f}")
     return row

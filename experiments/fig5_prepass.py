@@ -23,7 +23,6 @@ import numpy as np
 from acoid_jax import cli, pipeline, sharing
 from acoid_jax.baselines import protocol
 from acoid_jax.embedding import embed_split
-from acoid_jax.graph import Pair
 
 
 def retrieved_sets(ours: pipeline.Ours, cfg, split, budgets, seed):
@@ -77,14 +76,14 @@ def main(argv=None) -> int:
             tau, met = s.tau.value, s.metrics
         else:  # the same matcher on the nodes our retrieval sends; its τ on val likewise
             val_sets = retrieved_sets(ours, cfg, splits["val"], budgets, args.seed)
-            val = Pair(splits["val"].ego, splits["val"].collab)
+            val = splits["val"].pair
             tau = best_tau(gm.module, gm.params, gm.cfg, val, budgets, val_sets, cfg.sharing.k_max)
             test_sets = retrieved_sets(ours, cfg, splits["test"], budgets, args.seed)
             met, _ = protocol.evaluate(
                 gm.module,
                 gm.params,
                 gm.cfg,
-                Pair(splits["test"].ego, splits["test"].collab),
+                splits["test"].pair,
                 budgets,
                 tau,
                 k_max=cfg.sharing.k_max,

@@ -2,10 +2,14 @@
 
     python experiments/val_study.py --scenario normal-1 --seeds 0,1 \\
         "base=" "sun=--train.loss sun" "pool1=--model.pool_ratio 1.0"
+    python experiments/val_study.py --data data/cache/normal-2-<hash> --steps 800 \\
+        --batch 32 "contrastive=--train.loss contrastive" "paper=--train.loss paper"
 
 Each variant is NAME=OVERRIDES (config overrides on top of the Table I settings of
-`_common.scenario_config`). The model is trained on the training runs, and both τ and
-the metrics come from the validation run (k = 4, R = 3, collaborator -> ego): only the
+`_common.scenario_config`). The model is trained on the training runs (or on the train
+split of a dataset built by `python -m acoid_jax.dataset`, `--data DIR`), and τ, the
+metrics and the budget-free diagnostics (node accuracy, retrieval AUC) come from the
+validation run (k = 4, R = 3, collaborator -> ego): only the
 comparison between variants counts, never the test run — this is how settings are
 chosen without tuning on test data. Variants that override `--data.*` rebuild the
 dataset. Prints one JSON row per (variant, seed) and writes
@@ -35,18 +39,25 @@ def variants(specs: list[str]) -> dict[str, list[str]]:
 def main(argv=None) -> int:
     p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-1")
+    p.add_argument("--data", default=None, help="a built dataset folder (its train / val)")
     p.add_argument("--seeds", default="0,1")
+    p.add_argument("--references", action="store_true", help="also score the learning-free cues")
+    p.add_argument("--tag", default=None, help="names the CSV (default: the scenario)")
     p.add_argument("variant", nargs="+", help="NAME=OVERRIDES, e.g. 'sun=--train.loss sun'")
     args = C.parse(p, argv)
     cli.enable_compile_cache()
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.data:
+        args.scenario = Path(args.data).name.rsplit("-", 1)[0]
     base = C.scenario_config(args.scenario, args, logs=work / "logs", cache=work / "cache")
     rows = []
     for name, extra in variants(args.variant).items():
         for seed in [int(s) for s in args.seeds.split(",")]:
             cfg = config_lib.apply_overrides(base, [*extra, "--train.seed", str(seed)])
-            splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
+            splits = pipeline.splits(
+                cfg, args.data, ("train", "val"), log=lambda s: print("   ", s)
+            )
             t0 = time.perf_counter()
             run = work / "runs" / "val_study" / f"{args.scenario}-{name}-s{seed}"
             # trained without a look at the validation run, then scored on it
@@ -57,10 +68,21 @@ def main(argv=None) -> int:
             for pol in ("ours", "ours_ne"):
                 got = pipeline.score(emb, cfg, policy=pol, split="val", seed=seed, tau=tau).row()
                 row |= {f"{pol}_{k}": got[k] for k in ("f1", "bis")}
+            row |= {k: got[k] for k in C.DIAGNOSTICS}
             row["seconds"] = round(time.perf_counter() - t0, 1)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    path = out / f"val_study-{args.scenario}.csv"
+    if args.references:  # the learning-free cues on the same validation run, for scale
+        cfg = config_lib.apply_overrides(base, [])
+        splits = pipeline.splits(cfg, args.data, ("val",), log=lambda s: print("   ", s))
+        for kind in ("appearance", "appearance_mean"):
+            ref = pipeline.Reference(kind)
+            got = pipeline.score(ref, cfg, splits, split="val", seed=0).row()
+            row = {"variant": ref.name, "overrides": "", "seed": 0}
+            row |= {f"ours_{k}": got[k] for k in ("f1", "bis")}
+            rows.append(row | {k: got[k] for k in C.DIAGNOSTICS})
+            print(json.dumps(rows[-1]), flush=True)
+    path = out / f"val_study-{args.tag or args.scenario}.csv"
     C.write_csv(path, rows)
     print(f"wrote {path}")
     return 0

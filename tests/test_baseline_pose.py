@@ -80,9 +80,7 @@ def test_held_sets_are_the_protocols_and_success_follows_three_arrivals(ds):
     pose is exact exactly when 3 of them have arrived (else no estimate)."""
     budgets = np.array([1, 1, 1, 1, 1])
     out = bpose.pose_outputs(ORACLE, None, None, ds, budgets[None], 0.5, seed=4, k_max=O, batch=4)
-    _, counts = protocol.evaluate(
-        ORACLE, None, None, graph.Pair(ds.ego, ds.collab), budgets, 0.5, seed=4, k_max=O
-    )
+    _, counts = protocol.evaluate(ORACLE, None, None, ds.pair, budgets, 0.5, seed=4, k_max=O)
     tp = np.asarray(counts.tp)[:, :, 0]  # [P, R] collaborator -> ego
     np.testing.assert_array_equal(out.n_corr[:, 0], tp)
     assert tp.min() < 3 <= tp.max()  # the rounds do cross the threshold

@@ -345,7 +345,7 @@ def _accuracy_of(y: np.ndarray, d: data.PairData) -> tuple[float, float]:
 def _accuracy(mod, cfg, params, d: data.PairData) -> tuple[float, float]:
     """Accuracy with every valid collaborator node received."""
     run = jax.jit(lambda pairs, rec: common.batched_probs(mod, params, cfg, pairs, rec))
-    return _accuracy_of(np.asarray(run(Pair(d.ego, d.collab), d.collab.mask[:, -1])), d)
+    return _accuracy_of(np.asarray(run(d.pair, d.collab.mask[:, -1])), d)
 
 
 def _garbage_data(d: data.PairData, seed: int) -> data.PairData:
@@ -383,7 +383,7 @@ def test_fit_learns_and_compiles_once(name, tiny_sets):
     else:  # accuracy of the mean MC prediction before rejection, and its uncertainty
         rec = held_out.collab.mask[:, -1]
         predict = jax.jit(jax.vmap(lambda p, r: bdgm.predict(res.params, p, r, cfg)))
-        mean, unc = (np.asarray(a) for a in predict(Pair(held_out.ego, held_out.collab), rec))
+        mean, unc = (np.asarray(a) for a in predict(held_out.pair, rec))
         acc, chance = _accuracy_of(mean, held_out)
         cov = _truth(held_out).any(1)
         # trained uncertainty is higher on non-covisible query nodes

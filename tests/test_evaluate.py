@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from acoid_jax import _sweep_cli as sweep_mod
 from acoid_jax import checkpoint, config, data, evaluate, model
-from acoid_jax import sweep as sweep_mod
 
 MODEL = config.ModelConfig(in_proj=16, width=16, heads=2, layers=1)
 DATA = config.DataConfig(features="appearance")  # synthetic features are all appearance

@@ -4,10 +4,11 @@ Every module of acoid_jax/ is parsed with `ast` (nothing is imported). Two impor
 are built: the import-time one (module-level statements, including those inside a
 top-level `if`/`try`/`with` or class body, but not `if __name__ == "__main__"` or
 `if TYPE_CHECKING` blocks, nor function bodies), and the full one that also counts the
-imports inside functions (deferred on purpose: heavy or optional modules, command
-modules reached from a core module's script block). The import-time graph must have no
-cycle, the core (CORE) may import only the core and `config`, and no module may import a
-command module (COMMANDS); the cycles of the full graph are printed, not failed on.
+imports inside functions (deferred on purpose: heavy or optional modules). A script
+block is in neither: it runs only when the module is the program (`python -m
+acoid_jax.sweep` reaching its command in `_sweep_cli`). The import-time graph must have
+no cycle, the core (CORE) may import only the core and `config`, no module may import a
+command module (COMMANDS), and the full graph must have no cycle either.
 
 Size: every module over SOFT_LIMIT lines outside acoid_jax/sim/ is printed, and none may
 exceed CEILING: 400 lines, the issue-16 target, reached in session 5 by splitting
@@ -52,15 +53,15 @@ def _is_script_or_typing_block(node: ast.If) -> bool:
 
 
 def _import_nodes(tree: ast.Module, *, deferred: bool):
-    """The Import/ImportFrom nodes run at import time (deferred: every one in the file)."""
-    if deferred:
-        yield from (n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom))
-        return
+    """The Import/ImportFrom nodes run at import time (deferred: also those inside
+    functions; never those of a script block, which runs only as the program)."""
     stack = list(tree.body)
     while stack:
         node = stack.pop()
         if isinstance(node, ast.Import | ast.ImportFrom):
             yield node
+        elif deferred and isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            yield from (n for n in ast.walk(node) if isinstance(n, ast.Import | ast.ImportFrom))
         elif isinstance(node, ast.If):
             if not _is_script_or_typing_block(node):
                 stack += node.body + node.orelse
@@ -158,6 +159,9 @@ def test_graph_sees_known_edges():
     assert "acoid_jax._sweep_cli" not in g["acoid_jax.sweep"]  # only in its script block
     full = import_graph(deferred=True)
     assert all(g[m] <= full[m] for m in g)
+    assert "acoid_jax.dataset" in full["acoid_jax.pipeline"]  # inside a function
+    assert "acoid_jax.dataset" not in g["acoid_jax.pipeline"]
+    assert "acoid_jax._sweep_cli" not in full["acoid_jax.sweep"]  # a script block
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
@@ -178,12 +182,9 @@ def test_commands_are_imported_by_no_module():
     assert not bad, f"modules importing command modules at import time: {bad}"
 
 
-def test_report_cycles_through_deferred_imports(capsys):
+def test_no_import_cycle_through_deferred_imports():
     found = cycles(import_graph(deferred=True))
-    with capsys.disabled():
-        print(f"\ncycles through function-level imports ({len(found)}):")
-        for comp in found:
-            print("  " + " <-> ".join(comp))
+    assert not found, f"cycles through function-level imports: {found}"
 
 
 def test_module_sizes(capsys):

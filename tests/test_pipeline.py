@@ -9,10 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from acoid_jax import coid_eval, config, data, diagnostics, model, pipeline
+from acoid_jax import coid_eval, config, data, diagnostics, eval_report, model, pipeline
 from acoid_jax.baselines import gcn_gm, protocol
 from acoid_jax.embedding import embed_split
-from acoid_jax.graph import Pair
 
 MODEL = config.ModelConfig(in_proj=16, width=16, heads=2, layers=1)
 DATA = config.DataConfig(features="appearance")  # synthetic features are all appearance
@@ -66,7 +65,7 @@ def test_every_method_is_one_score(setup):
     assert list(got) == ["ours", "ref_appearance", "ref_appearance_mean", "gcn_gm"]
     assert got["gcn_gm"].policy == "random" and list(got["gcn_gm"].diagnostics) == ["node_acc"]
     base, test = setup["methods"][3], splits["test"]
-    want = protocol.node_accuracy(base.module, base.params, base.cfg, Pair(test.ego, test.collab))
+    want = protocol.node_accuracy(base.module, base.params, base.cfg, test.pair)
     assert got["gcn_gm"].diagnostics["node_acc"] == want
     assert got["ours"].policy == CFG.sharing.policy
     for name in ("ours", "ref_appearance", "ref_appearance_mean"):
@@ -97,15 +96,15 @@ def test_tau_is_chosen_on_validation_never_on_the_scored_split(setup):
     val = diagnostics.reference_embeddings(splits["val"], ref.kind, DATA.features)
     want = coid_eval.choose_tau(val, point, "ours", seed=0, **kw)
     assert pipeline.score(ref, CFG, splits).tau.value == float(want.tau)
-    vp = Pair(splits["val"].ego, splits["val"].collab)
+    vp = splits["val"].pair
     want = protocol.choose_tau(base.module, base.params, base.cfg, vp, point, seed=1, k_max=32)
     assert pipeline.score(base, CFG, splits).tau.value == want
 
 
 def test_ours_and_references_score_as_the_evaluation_report(setup):
-    """pipeline.score gives the numbers of `coid_eval.report` (evaluate's command)."""
+    """pipeline.score gives the numbers of `eval_report.report` (evaluate's command)."""
     splits, ours = setup["splits"], setup["methods"][0]
-    doc = coid_eval.report(CFG, ours.params, splits, policies=("ours", "ours_ne"), seed=3)
+    doc = eval_report.report(CFG, ours.params, splits, policies=("ours", "ours_ne"), seed=3)
     emb = pipeline.embed(ours, CFG, splits, ["val", "test"])
     tau = pipeline.choose_tau(emb, CFG, seed=3)
     assert (tau.value, tau.source, tau.f1) == (doc["tau"], doc["tau_source"], doc["tau_f1"])
@@ -124,7 +123,7 @@ def test_ours_and_references_score_as_the_evaluation_report(setup):
 def test_a_baseline_scores_as_its_protocol(setup):
     splits, base = setup["splits"], setup["methods"][3]
     s = pipeline.score(base, CFG, splits, seed=4)
-    test = Pair(splits["test"].ego, splits["test"].collab)
+    test = splits["test"].pair
     met, _ = protocol.evaluate(
         base.module, base.params, base.cfg, test, [2, 2], s.tau.value, seed=4, k_max=32
     )

@@ -46,7 +46,7 @@ def _similarity():
 @pytest.fixture(scope="module")
 def pairs():
     d = data.synthetic_pairs(12, window=2, slots=6, feat_dim=4, seed=3)
-    return graph.Pair(d.ego, d.collab)
+    return d.pair
 
 
 def test_everything_sent_gives_perfect_scores(pairs):
@@ -170,7 +170,7 @@ def test_node_accuracy_is_ours_diagnostic_for_a_baseline():
     from acoid_jax import losses
 
     d = data.synthetic_pairs(11, window=3, slots=6, feat_dim=4, seed=3)
-    pairs = graph.Pair(d.ego, d.collab)
+    pairs = d.pair
     assert protocol.node_accuracy(ORACLE, None, None, pairs, batch=4) == 1.0
 
     def sim_probs(params, pair, received, cfg, *, key=None):

@@ -89,7 +89,7 @@ def test_step_compiles_once(dataset):
         pairs = train.as_pairs(tr.take(train.batch_indices(tr.size, 8, s, 0)))
         params, state, loss, _ = stepper.step(params, state, pairs)
         float(loss)
-    assert stepper.traces["step"] == 1
+    assert stepper.n_traces() == 1
 
 
 @pytest.mark.parametrize("n", [1, 2, 4])

@@ -114,7 +114,7 @@ def pose_outputs(
     chunks of `batch` pairs (one shape: the last chunk is padded, then cut). The pair
     keys are `split(key(seed), P)`, as `protocol.evaluate`'s."""
     inputs = pose_inputs(data) if inputs is None else inputs
-    pairs = Pair(data.ego, data.collab)
+    pairs = data.pair
     n = int(np.asarray(data.ego.mask).shape[0])
     if inputs.col_pos.shape[0] != n:
         raise ValueError(f"pose inputs of {inputs.col_pos.shape[0]} pairs for {n} pairs")
