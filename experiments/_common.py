@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -176,9 +178,17 @@ def ours_rows(
         f"retrieval AUC {diag['retrieval_auc']:.3f}"
     )
     if references:
-        for kind in ("appearance", "appearance_mean"):
-            ref = pipeline.Reference(kind)
-            rows[ref.name] = pipeline.score(ref, cfg, splits, seed=seed).row()
+        rows |= reference_rows(cfg, splits, seed=seed)
+    return rows
+
+
+def reference_rows(cfg, splits, *, seed: int = 0) -> dict[str, dict]:
+    """{"ref_appearance": row, "ref_appearance_mean": row}: the learning-free embeddings
+    scored like ours (their own τ on validation, the policy sharing.policy, test split)."""
+    rows = {}
+    for kind in ("appearance", "appearance_mean"):
+        ref = pipeline.Reference(kind)
+        rows[ref.name] = pipeline.score(ref, cfg, splits, seed=seed).row()
     return rows
 
 
@@ -196,13 +206,26 @@ def baseline_row(name: str, cfg, splits, seed: int, args, *, log=print) -> dict:
     return row
 
 
-def appearance_floor(cfg, log=print) -> dict:
-    """The appearance-only mutual-NN matcher on the test runs (no bandwidth limit)."""
+def appearance_floor(cfg, logs: Sequence[str | Path] | None = None, log=print) -> dict:
+    """The appearance-only mutual-NN matcher on the test runs (no bandwidth limit):
+    {precision, recall, f1} over `logs` (default: cfg's test runs), {} when a log is
+    missing (a dataset copied without its logs)."""
     from acoid_jax.sim.calibration import evaluate_log
 
-    paths = [data_lib.log_path(cfg, s) for s in cfg.data.test_seeds]
+    paths = [Path(p) for p in logs] if logs is not None else None
+    if paths is None:
+        paths = [data_lib.log_path(cfg, s) for s in cfg.data.test_seeds]
+    if missing := [str(p) for p in paths if not p.exists()]:
+        log(f"    no appearance floor: missing {', '.join(missing)}")
+        return {}
     res = [evaluate_log(str(p), comm_range=cfg.data.comm_range) for p in paths]
     return {k: float(np.mean([r[k] for r in res])) for k in ("precision", "recall", "f1")}
+
+
+def dataset_test_logs(folder: str | Path) -> list[str]:
+    """The test runs' logs a built dataset was made from (its manifest's sources)."""
+    sources = data_lib.read_manifest(Path(folder)).get("sources", {})
+    return [s["path"] for s in sources.get("test", [])]
 
 
 def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> None:
@@ -211,6 +234,67 @@ def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> 
         w = csv.DictWriter(f, fields or list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+class Welch(NamedTuple):
+    diff: float  # mean(a) - mean(b)
+    t: float
+    df: float  # Welch-Satterthwaite degrees of freedom
+    p: float  # two-sided
+
+
+def welch(a, b) -> Welch:
+    """Welch's unequal-variance t-test of mean(a) against mean(b), two-sided; t, df and
+    p are NaN with fewer than 2 values on a side (or no variance on either)."""
+    a, b = (np.asarray(x, float) for x in (a, b))
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    diff = float(a.mean() - b.mean()) if len(a) and len(b) else float("nan")
+    if len(a) < 2 or len(b) < 2:
+        return Welch(diff, float("nan"), float("nan"), float("nan"))
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return Welch(diff, float("nan"), float("nan"), float("nan"))
+    t = diff / math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    return Welch(diff, float(t), float(df), student_t_two_sided_p(t, df))
+
+
+def student_t_two_sided_p(t: float, df: float) -> float:
+    """P(|T| >= |t|) for Student's t with `df` degrees of freedom: the regularised
+    incomplete beta I_x(df/2, 1/2) at x = df / (df + t^2)."""
+    return _betainc(df / 2, 0.5, df / (df + t * t))
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta I_x(a, b) by its continued fraction (Lentz)."""
+    if x <= 0 or x >= 1:
+        return float(x >= 1)
+    if x > (a + 1) / (a + b + 2):  # the fraction converges fast on this side only
+        return 1.0 - _betainc(b, a, 1.0 - x)
+    ln = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b)
+    front = math.exp(ln + a * math.log(x) + b * math.log1p(-x)) / a
+    tiny, f, c, d = 1e-300, 1.0, 1.0, 0.0
+    for i in range(400):
+        m = i // 2
+        if i == 0:
+            num = 1.0
+        elif i % 2 == 0:
+            num = m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m))
+        else:
+            num = -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))
+        d = 1.0 + num * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + num / c
+        c = c if abs(c) > tiny else tiny
+        f *= c * d
+        if abs(1.0 - c * d) < 1e-14:
+            break
+    return front * (f - 1.0)
+
+
+def fmt(x: float, digits: int) -> str:
+    """x with `digits` decimals, "n/a" when it is not a number."""
+    return f"{x:.{digits}f}" if np.isfinite(x) else "n/a"
 
 
 def mean_std(values) -> str:

@@ -3,6 +3,9 @@
     python experiments/table1.py                 # full: 4 scenarios x 5 methods x 3 seeds
     python experiments/table1.py --quick         # tiny smoke version (minutes)
     python experiments/table1.py --scenarios normal-2 --seeds 0,1,2 --steps 3000
+    python experiments/table1.py --data normal-2=data/cache/normal-2-<hash> \\
+        --scenarios normal-2 --seeds 1 --steps 1600 --baseline-steps 1600 --batch 32
+    python experiments/table1.py --merge        # the table of every finished part
 
 For every scenario: simulate (or reuse) the runs, build the dataset, train our model and
 each baseline per training seed, choose every threshold on the validation run, score the
@@ -10,12 +13,22 @@ held-out test run with k = 4 nodes per round and 3 rounds (the paper's setting; 
 ours_ne share one trained model and differ in the sharing policy; the baselines receive
 random query nodes). The learning-free references (raw appearance and its temporal mean
 as embeddings, scored by the same protocol with their own tau) are extra rows, and every
-row of ours and the references carries the budget-free node accuracy. Writes
-experiments/results/table1{,-quick}.{csv,md}.
+row of ours and the references carries the budget-free node accuracy.
+
+The table is built from parts (one trained model of one scenario and seed, or one
+scenario's references or floor), each written to experiments/results/<tag>.parts/ when
+it finishes; a rerun skips the finished parts (`--fresh` redoes them), so the table can
+be made in pieces (a scenario or a seed at a time, other sessions, other processes),
+and every run, or `--merge` alone, merges all finished parts into
+experiments/results/<tag>.{csv,md} (default tag table1, table1-quick): mean ± std over
+the seeds, and Welch's t-test of ours against ours_ne and every baseline. `--data`
+takes built datasets (`python -m acoid_jax.dataset`, e.g. the >= 20k-pair ones) for
+some scenarios instead of simulating them.
 """
 
 from __future__ import annotations
 
+import csv
 import sys
 import time
 from pathlib import Path
@@ -33,13 +46,112 @@ def parse(argv):
     p.add_argument("--methods", default=",".join(C.METHODS))
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
     p.add_argument("--tag", default=None, help="output name (default table1 / table1-quick)")
+    p.add_argument(
+        "--data",
+        default="",
+        help="built datasets (`python -m acoid_jax.dataset`) instead of simulating: "
+        "SCENARIO=DIR[,SCENARIO=DIR...]; the other scenarios are simulated",
+    )
+    p.add_argument(
+        "--merge", action="store_true", help="only merge the finished parts into the table"
+    )
+    p.add_argument("--fresh", action="store_true", help="redo parts already finished")
     return C.parse(p, argv)
 
 
+def datasets(spec: str) -> dict[str, str]:
+    """{scenario: dataset folder} of --data."""
+    out = {}
+    for item in filter(None, spec.split(",")):
+        scen, sep, path = item.partition("=")
+        if not sep or scen not in SCENARIOS:
+            raise SystemExit(f"--data: expected SCENARIO=DIR (scenarios {SCENARIOS}), got {item!r}")
+        out[scen] = path
+    return out
+
+
+# ------------------------------------------------------------------------------ parts
+# A part is one training (ours: both policies; one baseline) of one scenario and seed,
+# or the references or the floor of one scenario: its rows in <tag>.parts/<name>.csv,
+# written when it finishes, so a stopped run loses at most the part it was in and
+# parts run at different times (or in different processes) merge into one table.
+
+
+def part_name(scen: str, what: str, seed: int | None = None) -> str:
+    return f"{scen}-{what}" + ("" if seed is None else f"-s{seed}")
+
+
+def read_parts(folder: Path) -> dict[str, list[dict]]:
+    """{part name: rows} of every finished part (numbers as floats, seed as int)."""
+    out = {}
+    for path in sorted(folder.glob("*.csv")):
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        for r in rows:
+            for k, v in r.items():
+                if k == "seed":
+                    r[k] = int(v)
+                elif k not in ("scenario", "method"):
+                    r[k] = float(v) if v not in ("", None) else float("nan")
+        out[path.stem] = rows
+    return out
+
+
+def write_part(folder: Path, name: str, rows: list[dict]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f"{name}.csv.tmp"
+    C.write_csv(tmp, rows, FIELDS)
+    tmp.replace(folder / f"{name}.csv")  # whole or absent
+
+
+def plan(scenarios, methods, seeds) -> list[tuple[str, str, int | None]]:
+    """Every part of the table: (scenario, what, seed); `what` is "floor", "references",
+    "ours" (ours and ours_ne from one trained model) or a baseline."""
+    ours = any(m in methods for m in ("ours", "ours_ne"))
+    base = [m for m in methods if m not in ("ours", "ours_ne")]
+    out = []
+    for scen in scenarios:
+        out += [(scen, "floor", None), (scen, "references", None)]
+        for seed in seeds:
+            out += [(scen, "ours", seed)] if ours else []
+            out += [(scen, b, seed) for b in base]
+    return out
+
+
+def run_part(scen, what, seed, cfg, splits, methods, args, work, tag) -> list[dict]:
+    head = {"scenario": scen, "seed": -1 if seed is None else seed}
+    if what == "floor":  # on the test logs the dataset was built from
+        logs = C.dataset_test_logs(args.data_of[scen]) if scen in args.data_of else None
+        got = C.appearance_floor(cfg, logs)
+        return [{**head, "method": FLOOR, **got}] if got else []
+    if what == "references":
+        got = C.reference_rows(cfg, splits, seed=0)
+        return [{**head, "method": m, **r} for m, r in got.items()]
+    if what == "ours":
+        pol = [m for m in ("ours", "ours_ne") if m in methods]
+        run = work / "runs" / tag / f"{scen}-s{seed}"
+        got = C.ours_rows(cfg, splits, run, seed, policies=pol, references=False)
+        return [{**head, "method": m, **r} for m, r in got.items()]
+    return [{**head, "method": what, **C.baseline_row(what, cfg, splits, seed, args)}]
+
+
 COLUMNS = (*C.METRICS, "node_acc")  # per scenario; node accuracy needs no budget
+FLOOR = "appearance_nn_floor"  # the appearance-only mutual-NN matcher, all objects shared
+FIELDS = [
+    "scenario",
+    "method",
+    "seed",
+    *C.METRICS,
+    "tau",
+    *C.DIAGNOSTICS,
+    *C.BASELINE_DIAGNOSTICS,
+]
+TESTED = ("f1", "bis")  # Welch's t of ours against each other method on these
 
 
-def markdown(rows: list[dict], floors: dict, scenarios, methods, note: str) -> str:
+def markdown(rows: list[dict], scenarios, methods, note: str) -> str:
+    floors = {r["scenario"]: r for r in rows if r["method"] == FLOOR}
+    rows = [r for r in rows if r["method"] != FLOOR]
     lines = ["# Table I (reproduced)", "", note, ""]
     head = "| method | " + " | ".join(
         f"{s} P | {s} R | {s} F1 | {s} BIS | {s} node acc" for s in scenarios
@@ -58,29 +170,48 @@ def markdown(rows: list[dict], floors: dict, scenarios, methods, note: str) -> s
         cells += [f"{f[k]:.4f}" if k in f else "–" for k in ("precision", "recall", "f1")]
         cells += ["–", "–"]
     lines.append("| appearance NN (floor, all objects shared) | " + " | ".join(cells) + " |")
+    lines += ["", *welch_table(rows, scenarios, methods)]
     return "\n".join(lines) + "\n"
 
 
-def write(out, tag, rows, floors, scenarios, methods, sizes: str, seeds, argv, t0) -> None:
-    fields = [
-        "scenario",
-        "method",
-        "seed",
-        *C.METRICS,
-        "tau",
-        *C.DIAGNOSTICS,
-        *C.BASELINE_DIAGNOSTICS,
+def welch_table(rows: list[dict], scenarios, methods) -> list[str]:
+    """Welch's t-test (two-sided) of ours against ours_ne and each baseline, per
+    scenario, over the training seeds, on F1 and BIS."""
+    others = [m for m in methods if m != "ours"]
+    if "ours" not in methods or not others:
+        return []
+    lines = [
+        "Welch's t-test of ours against each method over the training seeds (two-sided; "
+        "diff = mean of ours minus mean of the other; needs >= 2 seeds on both sides):",
+        "",
+        "| scenario | ours vs | seeds | "
+        + " | ".join(f"{k} diff | {k} t | {k} df | {k} p" for k in TESTED)
+        + " |",
+        "|---" * (3 + 4 * len(TESTED)) + "|",
     ]
-    C.write_csv(out / f"{tag}.csv", rows, fields)
-    done = [s for s in scenarios if s in floors]
-    wall = time.perf_counter() - t0
-    note = (
-        f"Command: `python experiments/table1.py {' '.join(argv or sys.argv[1:])}`; "
-        f"wall time {wall / 60:.1f} min; sizes: {sizes}; seeds {seeds}. Direction "
-        "collaborator -> ego (the paper's), k = 4 nodes per round, 3 rounds; mean ± std "
-        f"over training seeds. Scenarios finished: {', '.join(done)}."
-    )
-    (out / f"{tag}.md").write_text(markdown(rows, floors, done, methods, note))
+    for s in scenarios:
+        ours = [r for r in rows if r["scenario"] == s and r["method"] == "ours"]
+        for m in others:
+            them = [r for r in rows if r["scenario"] == s and r["method"] == m]
+            if not ours or not them:
+                continue
+            cells = [s, m, f"{len(ours)} / {len(them)}"]
+            for k in TESTED:
+                w = C.welch([r[k] for r in ours], [r[k] for r in them])
+                cells += [
+                    f"{w.diff:+.4f}",
+                    *(C.fmt(v, d) for v, d in ((w.t, 2), (w.df, 1), (w.p, 4))),
+                ]
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def write(out: Path, tag: str, rows: list[dict], scenarios, methods, note: str) -> None:
+    """<tag>.csv (every row of the parts of `scenarios`) and <tag>.md (the table)."""
+    rows = [r for r in rows if r["scenario"] in scenarios]
+    C.write_csv(out / f"{tag}.csv", rows, FIELDS)
+    done = [s for s in scenarios if any(r["scenario"] == s for r in rows)]
+    (out / f"{tag}.md").write_text(markdown(rows, done, methods, note))
 
 
 def main(argv=None) -> int:
@@ -89,38 +220,66 @@ def main(argv=None) -> int:
     scenarios = args.scenarios.split(",")
     methods = args.methods.split(",")
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
+    data = args.data_of = datasets(args.data)
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = args.tag or ("table1-quick" if args.quick else "table1")
-    rows, floors, t0 = [], {}, time.perf_counter()
-    sizes = None
-    for scen in scenarios:
+    folder, t0 = out / f"{tag}.parts", time.perf_counter()
+    todo = plan(scenarios, methods, seeds)
+    done = {} if args.fresh else read_parts(folder)
+    if args.merge:
+        todo = []
+    cfg = C.scenario_config(scenarios[0], args, logs=work / "logs", cache=work / "cache")
+    sizes = C.describe(cfg, args)
+    left = [t for t in todo if part_name(*t) not in done]
+    print(f"{tag}: {len(todo) - len(left)} of {len(todo)} parts finished; {sizes}")
+    splits_of = {}
+    for scen, what, seed in left:
         cfg = C.scenario_config(scen, args, logs=work / "logs", cache=work / "cache")
-        if sizes is None:
-            sizes = C.describe(cfg, args)
-            print(f"{tag}: scenarios {scenarios}, methods {methods}, seeds {seeds}, {sizes}")
-        print(f"[{scen}] data ({time.perf_counter() - t0:.0f} s)")
-        splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
-        floors[scen] = C.appearance_floor(cfg)
-        for seed in seeds:
-            ours = [m for m in ("ours", "ours_ne") if m in methods]
-            if ours:
-                got = C.ours_rows(
-                    cfg,
-                    splits,
-                    work / "runs" / tag / f"{scen}-s{seed}",
-                    seed,
-                    policies=ours,
-                    references=seed == seeds[0],  # the references do not depend on it
-                )
-                rows += [{"scenario": scen, "method": m, "seed": seed, **r} for m, r in got.items()]
-            for name in [m for m in methods if m not in ("ours", "ours_ne")]:
-                row = C.baseline_row(name, cfg, splits, seed, args)
-                rows.append({"scenario": scen, "method": name, "seed": seed, **row})
-        # written after every scenario, so a long run that is stopped keeps what it has
-        write(out, tag, rows, floors, scenarios, methods, sizes, seeds, argv, t0)
+        if scen not in splits_of:
+            print(f"[{scen}] data ({time.perf_counter() - t0:.0f} s)")
+            names = ("train", "val", "test")
+            splits_of = {scen: pipeline.splits(cfg, data.get(scen), names, log=_indent)}
+        print(f"[{scen}] {what}" + ("" if seed is None else f" seed {seed}"))
+        got = run_part(scen, what, seed, cfg, splits_of[scen], methods, args, work, tag)
+        write_part(folder, part_name(scen, what, seed), got)
+        done[part_name(scen, what, seed)] = got
+        write(out, tag, _rows(done), scenarios, methods, _note(args, argv, sizes, seeds, t0))
+    write(out, tag, _rows(done), scenarios, methods, _note(args, argv, sizes, seeds, t0))
     print((out / f"{tag}.md").read_text())
     return 0
+
+
+def _indent(msg: str) -> None:
+    print("   ", msg)
+
+
+def _rows(done: dict) -> list[dict]:
+    """Every row of the finished parts, by scenario, method (ours, the references, the
+    baselines, the floor), seed."""
+    order = ("ours", "ours_ne", *C.REFERENCE_METHODS, *pipeline.BASELINE_NAMES, FLOOR)
+
+    def key(r):
+        scen = SCENARIOS.index(r["scenario"]) if r["scenario"] in SCENARIOS else len(SCENARIOS)
+        return (
+            scen,
+            r["scenario"],
+            order.index(r["method"]) if r["method"] in order else 99,
+            r["seed"],
+        )
+
+    return sorted((r for rows in done.values() for r in rows), key=key)
+
+
+def _note(args, argv, sizes, seeds, t0) -> str:
+    return (
+        f"Last command: `python experiments/table1.py {' '.join(argv or sys.argv[1:])}` "
+        f"({(time.perf_counter() - t0) / 60:.1f} min); sizes: {sizes}; seeds {seeds}. "
+        "Merged from the finished parts in the .parts folder beside this file (one CSV "
+        "per trained model, the references and the floor of each scenario). Direction "
+        "collaborator -> ego (the paper's), k = 4 nodes per round, 3 rounds; mean ± std "
+        "over training seeds; tau chosen on each scenario's validation split."
+    )
 
 
 if __name__ == "__main__":

@@ -53,7 +53,9 @@ def test_table1_smoke(tmp_path):
     )
     got = rows(tmp_path / "r" / "table1-quick.csv")
     refs = ["ref_appearance", "ref_appearance_mean"]
+    floor = got.pop()
     assert [r["method"] for r in got] == ["ours", "ours_ne", *refs, "gcn_gm"]
+    assert floor["method"] == "appearance_nn_floor" and 0.0 <= float(floor["f1"]) <= 1.0
     for r in got:
         for k in ("precision", "recall", "f1"):
             assert 0.0 <= float(r[k]) <= 1.0
@@ -78,7 +80,7 @@ def test_table1_quick_all_scenarios(tmp_path):
     )
     got = rows(tmp_path / "r" / "table1-quick.csv")
     assert {r["scenario"] for r in got} == {"normal-1", "normal-2", "normal-3", "crowd"}
-    assert len(got) == 4 * (5 + 2)  # 5 methods and the 2 learning-free references
+    assert len(got) == 4 * (5 + 2 + 1)  # 5 methods, the 2 learning-free references, the floor
 
 
 @pytest.mark.slow
@@ -226,3 +228,86 @@ def test_sizes_are_config_values(tmp_path):
     bad = C.parse(C.experiment_parser("x"), ["--model.nope", "1"])
     with pytest.raises(config.ConfigError, match="nope"):
         C.scenario_config("crowd", bad, logs=tmp_path, cache=tmp_path)
+
+
+def test_welch_against_known_values():
+    """Student t's two-sided p at the textbook 5 % points; Welch on a hand-made case."""
+    C = _common()
+    for t, df in ((2.776445, 4), (2.228139, 10), (12.706205, 1), (-2.776445, 4)):
+        assert abs(C.student_t_two_sided_p(t, df) - 0.05) < 1e-6
+    assert (
+        C.student_t_two_sided_p(0.0, 3) == 1.0 and abs(C.student_t_two_sided_p(1, 1) - 0.5) < 1e-12
+    )
+    # a = 1, 2, 3 (var 1), b = 4, 5, 7 (var 7/3): se^2 = 1/3 + 7/9, df = se^4 / (...)
+    w = C.welch([1, 2, 3], [4, 5, 7])
+    se2 = 1 / 3 + 7 / 9
+    assert abs(w.diff + 10 / 3) < 1e-12 and abs(w.t - (-10 / 3) / se2**0.5) < 1e-12
+    assert abs(w.df - se2**2 / ((1 / 3) ** 2 / 2 + (7 / 9) ** 2 / 2)) < 1e-12
+    assert 0.034 < w.p < 0.0507  # between the df = 4 and df = 3 p of |t| = 3.16
+    one = C.welch([0.5], [0.1, 0.2])
+    assert abs(one.diff - 0.35) < 1e-12 and all(x != x for x in one[1:])  # NaN: one seed
+
+
+def _table1(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location("table1", ROOT / "experiments" / "table1.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module.pipeline, "splits", lambda *a, **k: {})  # no simulation
+    return module
+
+
+def test_table1_parts_resume_and_merge(tmp_path, monkeypatch):
+    """Table I is made of parts: each is written when it finishes, a rerun does only the
+    missing ones, `--merge` runs none, and the table (mean ± std, Welch's t) is built
+    from every finished part."""
+    T = _table1(monkeypatch)
+    calls = []
+
+    def fake_part(scen, what, seed, cfg, splits, methods, args, work, tag):
+        calls.append((scen, what, seed))
+        head = {"scenario": scen, "seed": -1 if seed is None else seed}
+        if what == "floor":
+            return [{**head, "method": T.FLOOR, "precision": 0.4, "recall": 0.3, "f1": 0.35}]
+        vals = {"ours": 0.5, "ours_ne": 0.4, "gcn_gm": 0.3}
+        names = ["ours", "ours_ne"] if what == "ours" else [what]
+        if what == "references":
+            names, seed = ["ref_appearance", "ref_appearance_mean"], 0
+        out = []
+        for m in names:
+            v = vals.get(m, 0.2) + 0.01 * seed + (0.002 * seed * seed if m == "ours" else 0)
+            row = dict(precision=v, recall=v, f1=v, bis=2 * v, tau=0.5, node_acc=v)
+            out.append({**head, "method": m, **row})
+        return out
+
+    monkeypatch.setattr(T, "run_part", fake_part)
+    out = tmp_path / "r"
+    where = ["--out", str(out), "--work", str(tmp_path / "w")]
+    what = ["--scenarios", "normal-1", "--methods", "ours,ours_ne,gcn_gm"]
+    argv = [*what, "--seeds", "0,1", *where]
+    assert T.main(argv) == 0
+    assert sorted(calls, key=str) == sorted(
+        [("normal-1", w, s) for w in ("ours", "gcn_gm") for s in (0, 1)]
+        + [("normal-1", "floor", None), ("normal-1", "references", None)],
+        key=str,
+    )
+    table = (out / "table1.md").read_text()
+    assert len(list((out / "table1.parts").glob("*.csv"))) == 6
+
+    calls.clear()
+    assert T.main(argv) == 0 and calls == []  # every part finished: nothing runs
+    assert (out / "table1.md").read_text().split("\n", 3)[3] == table.split("\n", 3)[3]
+    (out / "table1.parts" / "normal-1-gcn_gm-s1.csv").unlink()
+    assert T.main(argv) == 0 and calls == [("normal-1", "gcn_gm", 1)]
+    calls.clear()
+    assert T.main([*what, "--seeds", "0,1,2", "--merge", *where]) == 0
+    assert calls == []
+
+    got = rows(out / "table1.csv")
+    assert len(got) == 1 + 2 + 2 * 3  # floor, references, 2 seeds x (ours, ours_ne, gcn_gm)
+    md = (out / "table1.md").read_text()
+    assert "| ours | 0.5060 ± 0.0085 | 0.5060 ± 0.0085 |" in md  # 0.5 and 0.512
+    assert "| appearance NN (floor, all objects shared) | 0.4000 | 0.3000 | 0.3500 |" in md
+    # ours 0.5, 0.512 vs gcn_gm 0.3, 0.31: diff 0.201, se^2 = (0.012^2 + 0.01^2) / 2 / 2
+    t = 0.201 / ((0.012**2 / 2 + 0.01**2 / 2) / 2) ** 0.5
+    assert f"| normal-1 | gcn_gm | 2 / 2 | +0.2010 | {t:.2f} |" in md
