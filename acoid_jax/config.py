@@ -88,13 +88,14 @@ class TrainConfig:
     # used only when it divides train.batch (the default batch 32 is one chunk).
     microbatch: int = 32
     # "paper": Eqs. 14-15; "sun": Sun et al.'s circle loss; "contrastive": softmax
-    # cross-entropy of the matches + logistic covisibility (losses.py, docs/model.md).
-    loss: str = _choice("contrastive", "paper", "sun", "contrastive")
+    # cross-entropy of the matches + logistic covisibility; "paper_covis": Eq. 14's
+    # node-node terms + the same logistic covisibility (losses.py, docs/model.md).
+    loss: str = _choice("contrastive", "paper", "sun", "contrastive", "paper_covis")
     gamma: float = 40.0
     delta_p: float = 0.2
     delta_n: float = 1.4
-    temperature: float = 0.1  # contrastive: similarity / temperature are the logits
-    covis_weight: float = 1.0  # contrastive: weight of the covisibility term
+    temperature: float = 0.1  # contrastive, paper_covis: similarity / temperature = logits
+    covis_weight: float = 1.0  # contrastive, paper_covis: weight of the covisibility term
     eval_every: int = 200
     checkpoint_every: int = 500
     max_minutes: float = 0.0  # stop training after this wall time (0 = no limit)

@@ -33,6 +33,10 @@ cosine similarities s with a temperature t:
 Unlike Eq. 14 it does not ask z to lie within delta_p of every covisible node: only on
 the positive side of a logistic boundary, which a mean embedding can satisfy; and the
 node term is the softmax the matcher (Eq. 13) applies at test time.
+
+Paper node term + covisibility (`paper_covis_loss`, kind="paper_covis"; ours): Eq. 14's
+node-node terms (both directions, averaged over the valid anchors) plus the logistic
+covisibility term above in place of Eq. 14's node-graph terms.
 """
 
 from __future__ import annotations
@@ -47,13 +51,15 @@ __all__ = [
     "coid_loss",
     "circle_terms",
     "contrastive_loss",
+    "covisibility_term",
+    "paper_covis_loss",
     "pair_loss",
     "node_match_accuracy",
     "pairwise_distance",
 ]
 
 CIRCLE_KINDS = ("paper", "sun")
-KINDS = (*CIRCLE_KINDS, "contrastive")
+KINDS = (*CIRCLE_KINDS, "contrastive", "paper_covis")
 
 
 def pairwise_distance(a: Array, b: Array) -> Array:
@@ -215,13 +221,60 @@ def contrastive_loss(
     c2e, has_c = _info_nce(sim.T, corr.T, valid.T)
     n_anchor = jnp.sum(has_e) + jnp.sum(has_c)
     node = (jnp.sum(e2c) + jnp.sum(c2e)) / jnp.maximum(n_anchor, 1).astype(sim.dtype)
+    covis = covisibility_term(m_ego, mask_ego, z_ego, m_col, mask_col, z_col, cov_ego, cov_col,
+                              temperature=temperature)  # fmt: skip
+    return node + covis_weight * covis
+
+
+def covisibility_term(m_ego, mask_ego, z_ego, m_col, mask_col, z_col, cov_ego, cov_col, *,
+                      temperature: float = 0.1) -> Array:  # fmt: skip
+    """Mean over the valid nodes of both sides of BCE(sigmoid(cos(m_i, z') / t),
+    covisible_i), z' the other side's graph embedding; 0 for an empty pair."""
+    cov_ego, cov_col = cov_ego & mask_ego, cov_col & mask_col
     logit_e = (m_ego @ z_col) / temperature  # ego node i vs the collaborator's z'
     logit_c = (m_col @ z_ego) / temperature
     bce = jnp.sum(jnp.where(mask_ego, _bce_logits(logit_e, cov_ego), 0.0)) + jnp.sum(
         jnp.where(mask_col, _bce_logits(logit_c, cov_col), 0.0)
     )
     n_node = jnp.sum(mask_ego) + jnp.sum(mask_col)
-    covis = bce / jnp.maximum(n_node, 1).astype(sim.dtype)
+    return bce / jnp.maximum(n_node, 1).astype(logit_e.dtype)
+
+
+def paper_covis_loss(
+    m_ego: Array,
+    mask_ego: Array,
+    z_ego: Array,
+    m_col: Array,
+    mask_col: Array,
+    z_col: Array,
+    corr: Array,
+    cov_ego: Array,
+    cov_col: Array,
+    *,
+    gamma: float = 40.0,
+    delta_p: float = 0.2,
+    delta_n: float = 1.4,
+    hinge: bool = False,
+    temperature: float = 0.1,
+    covis_weight: float = 1.0,
+) -> Array:
+    """The paper's node-node term (Eq. 14 on D^node, both directions, averaged over the
+    valid anchors) plus the logistic covisibility term of `contrastive_loss` in place of
+    the paper's node-graph term. Arguments as `coid_loss`; a scalar, 0 for an empty pair.
+
+    Why: Eq. 14's absolute margins (positives within delta_p, every negative beyond
+    delta_n) make a node without a match far from all candidates, which a global match
+    threshold τ can use; the node-graph part of Eq. 14 asks one z to lie within delta_p of
+    every covisible node, which the logistic term does not (docs/model.md).
+    """
+    kw = dict(kind="paper", gamma=gamma, delta_p=delta_p, delta_n=delta_n, hinge=hinge)
+    corr = corr & mask_ego[:, None] & mask_col[None, :]
+    col_to_ego = circle_terms(m_col, mask_col, m_ego, corr.T, mask_ego[None] & ~corr.T, **kw)
+    ego_to_col = circle_terms(m_ego, mask_ego, m_col, corr, mask_col[None] & ~corr, **kw)
+    n_anchor = jnp.sum(mask_ego) + jnp.sum(mask_col)
+    node = (col_to_ego + ego_to_col) / jnp.maximum(n_anchor, 1).astype(m_ego.dtype)
+    covis = covisibility_term(m_ego, mask_ego, z_ego, m_col, mask_col, z_col, cov_ego, cov_col,
+                              temperature=temperature)  # fmt: skip
     return node + covis_weight * covis
 
 
@@ -234,6 +287,9 @@ def pair_loss(kind: str, *args: Array, **opts) -> Array:
     if kind == "contrastive":
         keep = ("temperature", "covis_weight")
         return contrastive_loss(*args, **{k: v for k, v in opts.items() if k in keep})
+    if kind == "paper_covis":
+        keep = ("gamma", "delta_p", "delta_n", "hinge", "temperature", "covis_weight")
+        return paper_covis_loss(*args, **{k: v for k, v in opts.items() if k in keep})
     if kind not in CIRCLE_KINDS:
         raise ValueError(f"unknown loss kind {kind!r}; allowed: {', '.join(KINDS)}")
     keep = ("gamma", "delta_p", "delta_n", "margin", "hinge")

@@ -172,7 +172,7 @@ def test_node_match_accuracy_ignores_masked_ego_nodes():
 def test_unknown_kind_raises():
     with pytest.raises(ValueError, match="allowed: paper, sun"):
         losses.coid_loss(*random_pair(8), kind="triplet")
-    with pytest.raises(ValueError, match="allowed: paper, sun, contrastive"):
+    with pytest.raises(ValueError, match="allowed: paper, sun, contrastive, paper_covis"):
         losses.pair_loss("triplet", *random_pair(8))
 
 
@@ -337,3 +337,52 @@ def test_loss_gradient_matches_central_differences(x64):
         fd = (shifted(eps) - shifted(-eps)) / (2 * eps)
         an = float(np.sum(np.asarray(g) * direction))
         np.testing.assert_allclose(an, fd, rtol=1e-5, atol=1e-8, err_msg=str(path))
+
+
+# ------------------------------------------------- paper node term + covisibility
+
+
+def naive_paper_covis(batch, gamma, t=0.1, w=1.0, dp=0.2, dn=1.4):
+    """Eq. 14's node-node terms over the valid anchors of both sides (mean), plus the
+    logistic covisibility term written out, in float64 NumPy."""
+    m_e, k_e, z_e, m_c, k_c, z_c, corr, cov_e, cov_c = (np.asarray(a) for a in batch)
+    corr = corr & k_e[:, None] & k_c[None]
+    node = naive_paper(m_c, k_c, m_e, corr.T, k_e[None] & ~corr.T, gamma, dp, dn)
+    node += naive_paper(m_e, k_e, m_c, corr, k_c[None] & ~corr, gamma, dp, dn)
+    bce = []
+    for m, k, z, cov in ((m_e, k_e, z_c, cov_e & k_e), (m_c, k_c, z_e, cov_c & k_c)):
+        for i in np.flatnonzero(k):
+            p = 1.0 / (1.0 + np.exp(-(np.float64(m[i]) @ np.float64(z)) / t))
+            bce.append(-np.log(p) if cov[i] else -np.log(1.0 - p))
+    return node / (k_e.sum() + k_c.sum()) + w * np.mean(bce)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_paper_covis_matches_dense_numpy(seed):
+    batch = random_pair(seed)
+    for gamma, t, w in ((4.0, 0.1, 1.0), (40.0, 0.5, 0.3)):
+        got = losses.pair_loss("paper_covis", *batch, gamma=gamma, temperature=t, covis_weight=w)
+        np.testing.assert_allclose(float(got), naive_paper_covis(batch, gamma, t, w), rtol=2e-5)
+
+
+def test_paper_covis_ignores_padding_is_zero_when_empty_and_has_true_gradients(x64):
+    batch = list(random_pair(3))
+    base = float(losses.paper_covis_loss(*batch))
+    m_e, m_c = np.array(batch[0]), np.array(batch[3])
+    m_e[-1], m_c[-2:] = 7.0, -3.0  # garbage in the masked slots
+    padded = [jnp.asarray(m_e), *batch[1:3], jnp.asarray(m_c), *batch[4:]]
+    assert float(losses.paper_covis_loss(*padded)) == pytest.approx(base, rel=1e-6)
+    empty = list(batch)
+    empty[1], empty[4] = jnp.zeros(O, bool), jnp.zeros(O, bool)
+    val, grads = jax.value_and_grad(losses.paper_covis_loss, argnums=(0, 3))(*empty)
+    assert float(val) == 0.0 and all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+    b64 = [jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a for a in random_pair(5)]
+
+    def f(m_e, z_e, m_c, z_c):
+        return losses.paper_covis_loss(
+            m_e, b64[1], z_e, m_c, b64[4], z_c, *b64[6:], gamma=4.0, temperature=0.3
+        )
+
+    from jax.test_util import check_grads
+
+    check_grads(f, (b64[0], b64[2], b64[3], b64[5]), order=1, modes=["rev"], eps=1e-6)
