@@ -11,7 +11,8 @@ config (sharing.budget = 4 nodes × sharing.rounds = 3 rounds, sharing.policy = 
 τ), times per pair, side by side in one process:
 
   E       the embedding of both graphs: `embedding._embed_program` (jit(vmap(embed)),
-          what `embed_split` runs) on one device-resident chunk of --embed-batch pairs;
+          what `embed_split` runs) on one chunk of --embed-batch pairs (host arrays, as
+          `embed_split` passes them);
   E_split `embed_split` of the whole split (the same compiled program over padded
           chunks, host gathers and the concatenation included);
   C       the CoID sharing rounds + matching + its metric counts: `coid_eval`'s sweep
@@ -31,7 +32,9 @@ headline ratios are P / (E + C) (the target: ≤ 0.20) and P / C. Every program 
 compiled once (the trace counters of `acoid_jax.tracing` and jit's cache size are
 checked and reported); compile time (first call − steady state) is apart; steady state is
 the median of warm calls with block_until_ready, the programs called round-robin so that
-a shared machine's load hits all of them alike. With --out DIR the results go to
+a shared machine's load hits all of them alike. A dataset built before the poses were
+saved (the default one) gets identity ground-truth poses, with a note: the timing does
+not read them, only the pose-success sanity line does. With --out DIR the results go to
 DIR/pose_overhead.json.
 """
 
@@ -187,6 +190,12 @@ def _first_call(fn, *args):
         out = jax.block_until_ready(fn(*args))
         dt = time.perf_counter() - t0
     return out, dt, ev.n
+
+
+def _finite(x) -> float | None:
+    """A float for JSON, None where not finite (strict JSON has no NaN)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
 
 
 def _cache_size(fn) -> int | None:
@@ -409,7 +418,7 @@ def main(argv=None) -> int:
             inliers_agree=float(np.mean(est.n_inliers == fused.n_inliers)),
             ok_agree=float(np.mean(est.ok == fused.ok)),
             pose_success=summ.success_rate,
-            median_t_err_m=summ.median_t_err,
+            median_t_err_m=_finite(summ.median_t_err),  # None: no pair has an estimate
         )
     info["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
 
