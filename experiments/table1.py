@@ -206,12 +206,15 @@ def welch_table(rows: list[dict], scenarios, methods) -> list[str]:
     return lines
 
 
-def write(out: Path, tag: str, rows: list[dict], scenarios, methods, note: str) -> None:
-    """<tag>.csv (every row of the parts of `scenarios`) and <tag>.md (the table)."""
-    rows = [r for r in rows if r["scenario"] in scenarios]
+def write(out: Path, tag: str, rows: list[dict], note: str) -> None:
+    """<tag>.csv (every row of every finished part) and <tag>.md (the table of every
+    scenario and method they hold, whichever run made them)."""
     C.write_csv(out / f"{tag}.csv", rows, FIELDS)
-    done = [s for s in scenarios if any(r["scenario"] == s for r in rows)]
-    (out / f"{tag}.md").write_text(markdown(rows, done, methods, note))
+    have = {r["scenario"] for r in rows}
+    shown = [s for s in SCENARIOS if s in have] + sorted(have - set(SCENARIOS))
+    present = {r["method"] for r in rows}
+    methods = [m for m in C.METHODS if m in present]
+    (out / f"{tag}.md").write_text(markdown(rows, shown, methods, note))
 
 
 def main(argv=None) -> int:
@@ -244,8 +247,8 @@ def main(argv=None) -> int:
         got = run_part(scen, what, seed, cfg, splits_of[scen], methods, args, work, tag)
         write_part(folder, part_name(scen, what, seed), got)
         done[part_name(scen, what, seed)] = got
-        write(out, tag, _rows(done), scenarios, methods, _note(args, argv, sizes, seeds, t0))
-    write(out, tag, _rows(done), scenarios, methods, _note(args, argv, sizes, seeds, t0))
+        write(out, tag, _rows(done), _note(args, argv, sizes, seeds, t0))
+    write(out, tag, _rows(done), _note(args, argv, sizes, seeds, t0))
     print((out / f"{tag}.md").read_text())
     return 0
 
