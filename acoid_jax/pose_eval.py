@@ -11,10 +11,9 @@ All of it is one `jit(vmap(vmap(...)))` program over pairs and budgets (the roun
 from the protocol's scan), compiled once per shape and option set; budgets and τ are
 traced. The host then reduces with `pose.pose_summary` and sums the fusion counts.
 
-This is a library module (host side): `pose_inputs` reads a `data.PairData`, the
-functions below jit the core. `report_pose` is what `python -m acoid_jax.evaluate
---pose` adds to the report (for every policy of the report); `pose_grid` is the
-budget × rounds grid of a Fig. 4-style heat map (`plot_pose_grid`). See docs/pose.md.
+A library module (host side): `pose_inputs` reads a `data.PairData`; `report_pose` is
+what `evaluate --pose` adds to the report (every policy of the report); `pose_grid` is
+the budget × rounds grid of a Fig. 4-style heat map (`plot_pose_grid`); docs/pose.md.
 """
 
 from __future__ import annotations
@@ -131,12 +130,8 @@ def _pair_round(pair, inp, received, key, tau, opts: PoseOptions, match_kw) -> P
     return pose_from_match(pair, inp, received, m, key, opts)
 
 
-def pose_from_match(
-    emb: PairEmbeddings, inp: PoseInputs, received, m, key, opts: PoseOptions
-) -> PairPose:
-    """One pair, one round, from a collaborator -> ego match `m` of the `received [O]`
-    nodes by any matcher (ours, a baseline): correspondences, RANSAC, pose error, fused
-    list and quality. `emb`: masks and ids only; `inp`: one pair's `PoseInputs`."""
+def solve_pose(inp: PoseInputs, m, key, opts: PoseOptions):
+    """The pose solve of one pair's match `m`: (correspondences, RANSAC estimate)."""
     corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
     est = ransac_2d(
         corr.src,
@@ -147,6 +142,16 @@ def pose_from_match(
         inlier_m=opts.inlier_m,
         min_inliers=opts.min_inliers,
     )
+    return corr, est
+
+
+def pose_from_match(
+    emb: PairEmbeddings, inp: PoseInputs, received, m, key, opts: PoseOptions
+) -> PairPose:
+    """One pair, one round, from a collaborator -> ego match `m` of the `received [O]`
+    nodes by any matcher (ours, a baseline): correspondences, RANSAC, pose error, fused
+    list and quality. `emb`: masks and ids only; `inp`: one pair's `PoseInputs`."""
+    corr, est = solve_pose(inp, m, key, opts)
     true = relative_pose(inp.ego_pose, inp.col_pose)
     t_err, yaw_err = pose_error(est.pose, true)
     m_fuse = m._replace(matched=m.matched & est.inliers) if opts.inliers_only else m

@@ -56,7 +56,7 @@ import numpy as np
 from acoid_jax import coid_eval, embedding, eval_inputs, model, pose_eval, tracing
 from acoid_jax import config as config_lib
 from acoid_jax.matching import match
-from acoid_jax.pose import correspondences_from_match, pose_summary, ransac_2d
+from acoid_jax.pose import pose_summary
 from acoid_jax.sharing import pair_geometry, share_from_geometry
 from benchmarks import machine_info, md_table, write_json
 
@@ -114,16 +114,7 @@ def solve_program(opts: pose_eval.PoseOptions):
     """jit(vmap(correspondences_from_match -> ransac_2d)): the solve of `pose_from_match`."""
 
     def one(inp, m, key):
-        corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
-        return ransac_2d(
-            corr.src,
-            corr.dst,
-            corr.valid,
-            key,
-            iters=opts.iters,
-            inlier_m=opts.inlier_m,
-            min_inliers=opts.min_inliers,
-        )
+        return pose_eval.solve_pose(inp, m, key, opts)[1]
 
     def run(inputs, matches, keys):
         tracing.count(_key("P"))
