@@ -3,7 +3,7 @@
     python -m benchmarks.dgmc_reference --dgmc-src /path/to/deep-graph-matching-consensus \
         [--data data/cache/normal-1-9149f7cd40b3] [--steps 300 900] [--batch 16] \
         [--sides ours ref] [--clip 10|none] [--ref-clip none] [--nll-eps 1e-8] \
-        [--test-steps 0 10 20] [--seed 0] [--out rows.json]
+        [--test-steps 0 10 20] [--seed 0] [--shared-draws [--streams N]] [--out rows.json]
 
 The reference is the published code (rusty1s/deep-graph-matching-consensus: `dgmc.DGMC`
 and `dgmc.models.SplineCNN`, unmodified, on PyG's `SplineConv`), imported from
@@ -24,6 +24,20 @@ averaged over every true match of the batch (the reference's `train()` of
 examples/pascal.py), sizes (ψ1: width, 2 SplineConvs, kernel 5, cat, dropout 0.5 before
 the final linear; ψ2: r channels, 2 layers, cat, no dropout; L = 10 in training).
 Each side draws its own init, dropout masks and random indicators from `--seed`.
+
+`--shared-draws` trains the two side by side on the same random numbers instead: our
+init (key `seed`) copied into the reference, the batches of `seed`, and per step the
+reference's own draws from torch's generator (seeded `seed`; ψ1's dropout of x_s and
+x_t, the L `randn` indicators) also fed into ours (`dgmc.loss_parts(noise=, drop=)`):
+they are drawn ahead by the same calls, the generator put back, and after the
+reference's unmodified step its state is asserted to be where the draws left it. On
+such shared draws the two batch losses agree to ~1e-6 at first (tests/
+test_dgmc_reference.py checks 5 steps); what remains (rounding, which 300 steps
+amplify; ours' `--clip` and `--nll-eps`, the reference's none and 1e-8; evaluation's
+fresh indicators, drawn per side) is the whole difference of the implementations, so
+the paired difference (ours - ref) of each accuracy, per stream, is far less noisy than
+comparing independently drawn runs. `--streams N` repeats over the streams seed ..
+seed + N - 1 and prints mean ± sd of the paired differences; rows "ours", "ref", "diff".
 
 Node accuracy (the issue's): over every collaborator node with a true ego match, the
 share whose argmax over the ego's nodes of S_L (after L = `--test-steps` consensus
@@ -56,7 +70,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from acoid_jax import baselines  # noqa: E402
+from acoid_jax import baselines, optim  # noqa: E402
 from acoid_jax.baselines import common, dgmc, gcn_gm  # noqa: E402
 from acoid_jax.data import load_split  # noqa: E402
 from acoid_jax.graph import Pair, STGraph  # noqa: E402
@@ -305,6 +319,149 @@ def train_ours(args, cfg, train, evals):
 
 
 # ----------------------------------------------------------------------------------
+# Both sides on the same draws.
+
+
+def reference_draws(graphs: Graphs, idx, cfg: dgmc.Config):
+    """The random numbers the reference's training forward on batch `idx` will take from
+    torch's global generator, drawn by the same calls in the same order (ψ1's dropout of
+    x_s, then of x_t; the L `randn((B, N_s, r))` of the consensus), the generator then
+    put back: ((m_s, m_t) dropout multipliers [N, C] or None, [L] indicators, the state
+    the forward must leave)."""
+    import torch
+    import torch.nn.functional as F
+
+    n_s = [graphs.sides["collab"][p][0].shape[0] for p in idx]
+    n_t = [graphs.sides["ego"][p][0].shape[0] for p in idx]
+    c = cfg.psi1
+    width = graphs.sides["ego"][idx[0]][0].shape[1] + c.layers * c.width  # cat=True
+    state = torch.get_rng_state()
+    masks = None
+    if c.dropout > 0:
+        masks = [
+            F.dropout(torch.ones(sum(n), width), p=c.dropout, training=True) for n in (n_s, n_t)
+        ]
+    rs = [torch.randn((len(idx), max(n_s), cfg.rnd_dim)) for _ in range(cfg.train_steps)]
+    after = torch.get_rng_state()
+    torch.set_rng_state(state)
+    return masks, rs, after
+
+
+def as_ours(pairs, masks, rs, cfg: dgmc.Config):
+    """The reference's draws (compact rows of valid nodes) in our padded layout: noise
+    [B, L, O_col, r], dropout multipliers (ego, collaborator) [B, O, C] (1 elsewhere)."""
+    c_m, e_m = np.asarray(pairs.collab.mask[:, -1]), np.asarray(pairs.ego.mask[:, -1])
+    b_n, o_c = c_m.shape
+    noise = np.zeros((b_n, cfg.train_steps, o_c, cfg.rnd_dim), np.float32)
+    for l, r in enumerate(rs):
+        for b in range(b_n):
+            noise[b, l, c_m[b]] = r[b, : c_m[b].sum()].numpy()
+    width = pairs.ego.feat.shape[-1] + cfg.psi1.layers * cfg.psi1.width
+    drop = []
+    for m, valid in zip((masks or [None, None])[::-1], (e_m, c_m), strict=True):
+        d = np.ones(valid.shape + (width,), np.float32)
+        if m is not None:
+            d[valid] = m.numpy()  # rows in batch then slot order: the compact order
+        drop.append(d)
+    return noise, tuple(drop)
+
+
+def shared_trainer(cfg: dgmc.Config, train, model, params, *, lr, clip, ref_clip):
+    """`step(idx) -> (our loss, the reference's loss)`: one Adam step of each side on the
+    train pairs `idx`, the reference unmodified (its own draws from torch's generator),
+    ours fed those draws (`dgmc.loss_parts(noise=, drop=)`). `state["params"]`: ours."""
+    import torch
+
+    graphs = Graphs(train, cfg.psi1.radius)
+    opt = optim.adam(lr, clip_norm=clip)
+    t_opt = torch.optim.Adam(model.parameters(), lr=lr)
+    ego = STGraph(*(np.asarray(a) for a in train.ego))
+    col = STGraph(*(np.asarray(a) for a in train.collab))
+    unused = jax.random.key(0)  # loss_parts draws nothing once noise and drop are given
+
+    def batch_loss(p, pairs, noise, drop):
+        parts = jax.vmap(
+            lambda pr, nz, dr: dgmc.loss_parts(p, pr, cfg, key=unused, noise=nz, drop=dr)
+        )(pairs, noise, drop)
+        tot = jnp.sum(parts, axis=0)
+        return tot[0] / jnp.maximum(tot[1], 1.0)
+
+    @jax.jit
+    def our_step(p, opt_state, pairs, noise, drop):
+        value, grads = jax.value_and_grad(batch_loss)(p, pairs, noise, drop)
+        updates, opt_state = opt.update(grads, opt_state, p)
+        return optim.apply_updates(p, updates), opt_state, value
+
+    state = {"params": params, "opt": opt.init(params)}
+
+    def step(idx):
+        idx = list(idx)
+        pairs = Pair(STGraph(*(a[idx] for a in ego)), STGraph(*(a[idx] for a in col)))
+        masks, rs, after = reference_draws(graphs, idx, cfg)
+        model.train()
+        model.num_steps = cfg.train_steps
+        batch, y = graphs.batch(idx)
+        t_opt.zero_grad()
+        s_0, s_l = model(*batch)
+        loss = model.loss(s_0, y)
+        loss = model.loss(s_l, y) + loss if cfg.train_steps > 0 else loss
+        loss.backward()
+        if ref_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), ref_clip)
+        t_opt.step()
+        assert torch.equal(torch.get_rng_state(), after), "the reference drew other numbers"
+        noise, drop = as_ours(pairs, masks, rs, cfg)
+        state["params"], state["opt"], value = our_step(
+            state["params"], state["opt"], jax.tree_util.tree_map(jnp.asarray, pairs), noise, drop
+        )
+        return float(value), loss.item()
+
+    return step, state
+
+
+def train_shared(args, cfg, train, evals, DGMC, SplineCNN, seed: int) -> list[dict]:
+    """One draw stream `seed`: our init (key `seed`) copied into the reference (torch
+    seeded with `seed`, whose stream then gives both sides' training draws), batches of
+    `seed`; rows ours / ref / diff (ours - ref) at every step in `--steps`."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    feat_dim = int(train.ego.feat.shape[-1])
+    k_init = jax.random.split(jax.random.key(seed))[0]
+    params = jax.jit(dgmc.init, static_argnums=(1, 2))(k_init, cfg, feat_dim)
+    model = build_reference(DGMC, SplineCNN, cfg, feat_dim, seed)
+    copy_into(model, params)
+    step, state = shared_trainer(
+        cfg, train, model, params, lr=args.lr, clip=args.clip, ref_clip=args.ref_clip
+    )
+    fns = {l: our_accuracy_fn(cfg, l) for l in args.test_steps}
+    order = common.batch_order(train.size, args.batch, max(args.steps), seed)
+    losses, rows, t0 = [], [], time.perf_counter()
+    for i in range(max(args.steps)):
+        losses.append(step(order[i]))
+        if i + 1 not in args.steps:
+            continue
+        last = np.asarray(losses[-50:])
+        ours = {"side": "ours", "seed": seed, "step": i + 1, "loss": float(last[:, 0].mean())}
+        ref = {"side": "ref", "seed": seed, "step": i + 1, "loss": float(last[:, 1].mean())}
+        rng = torch.get_rng_state()  # evaluation: each side its own fresh indicators
+        for split, ((pairs, truth), (g, n)) in evals.items():
+            for l, fn in fns.items():
+                h, c = fn(state["params"], pairs, truth, jax.random.key(seed + 1))
+                ours[f"{split}_L{l}"] = float(h) / max(float(c), 1.0)
+                ref[f"{split}_L{l}"] = ref_accuracy(model, g, n, l, seed + 1)
+        torch.set_rng_state(rng)
+        gap = np.abs(np.subtract(*np.asarray(losses[:10]).T)).max()
+        diff = {"side": "diff", "seed": seed, "step": i + 1, "loss_gap_first10": float(gap)}
+        diff |= {k: ours[k] - ref[k] for k in ours if k not in ("side", "seed", "step")}
+        ours["train_s"] = ref["train_s"] = time.perf_counter() - t0
+        for r in (ours, ref, diff):
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    return rows
+
+
+# ----------------------------------------------------------------------------------
 
 
 def check_agreement(cfg, data, DGMC, SplineCNN, graphs: Graphs) -> float:
@@ -336,6 +493,45 @@ def check_agreement(cfg, data, DGMC, SplineCNN, graphs: Graphs) -> float:
         start += len(vs)
     assert worst < 1e-4, f"S_0 of ours and the reference differ by {worst}"
     return worst
+
+
+def shared(args, cfg, train, splits) -> None:
+    """--shared-draws: `train_shared` over the streams, the table, mean ± sd of diff."""
+    DGMC, SplineCNN = import_reference(args.dgmc_src)
+    evals = {}
+    for s, d in splits.items():
+        pairs = Pair(*(STGraph(*(jnp.asarray(a) for a in g)) for g in (d.ego, d.collab)))
+        evals[s] = ((pairs, jnp.asarray(node_truth(d)[0])), (Graphs(d, cfg.psi1.radius), d.size))
+    first = args.splits[0]
+    worst = check_agreement(cfg, splits[first], DGMC, SplineCNN, evals[first][1][0])
+    print(f"S_0 on copied weights agrees: max |diff| {worst:.1e}")
+    rows = []
+    for seed in range(args.seed, args.seed + args.streams):
+        rows += train_shared(args, cfg, train, evals, DGMC, SplineCNN, seed)
+    cols = [f"{s}_L{l}" for s in args.splits for l in args.test_steps]
+    print("\n| side | stream | step | loss (last 50) | " + " | ".join(cols) + " |")
+    print("|---|---|---|---|" + "---|" * len(cols))
+    for r in rows:
+        print(
+            f"| {r['side']} | {r['seed']} | {r['step']} | {r['loss']:+.3f} | "
+            + " | ".join(f"{r[c]:+.4f}" if r["side"] == "diff" else f"{r[c]:.4f}" for c in cols)
+            + " |"
+        )
+    summary = []
+    for step in args.steps:
+        d = [r for r in rows if r["side"] == "diff" and r["step"] == step]
+        row = {"step": step, "streams": len(d)}
+        for c in ["loss"] + cols:
+            v = np.asarray([r[c] for r in d])
+            row[c] = [float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else float("nan")]
+        summary.append(row)
+        print(
+            f"ours - ref, step {step}, {len(d)} streams (mean ± sd): "
+            + ", ".join(f"{c} {row[c][0]:+.4f} ± {row[c][1]:.4f}" for c in cols)
+        )
+    if args.out:
+        out = {"args": vars(args), "rows": rows, "summary": summary}
+        Path(args.out).write_text(json.dumps(out, indent=1))
 
 
 def main(argv=None) -> None:
@@ -371,6 +567,14 @@ def main(argv=None) -> None:
         help="ours: dgmc.Config.nll_eps (default: dgmc's default)",
     )
     ap.add_argument("--same-init", action="store_true", help="copy our init into the reference")
+    ap.add_argument(
+        "--shared-draws",
+        action="store_true",
+        help="train both sides side by side on the same init, batches and random numbers",
+    )
+    ap.add_argument(
+        "--streams", type=int, default=1, help="--shared-draws: draw streams seed..seed+N-1"
+    )
     ap.add_argument("--splits", nargs="+", default=["val", "test"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -389,6 +593,9 @@ def main(argv=None) -> None:
     print(f"cfg {cfg}; batch {args.batch}, lr {args.lr}, seed {args.seed}")
     print(f"clip: ours {args.clip}, reference {args.ref_clip}")
     rows = []
+    if args.shared_draws:
+        shared(args, cfg, train, splits)
+        return
     if "ref" in args.sides:
         DGMC, SplineCNN = import_reference(args.dgmc_src)
         graphs = {s: (Graphs(d, psi1.radius), d.size) for s, d in splits.items()}

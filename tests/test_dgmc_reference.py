@@ -529,3 +529,36 @@ def test_adam_steps_agree_with_torch_adam(setup, clip):
         assert gap < 5e-5
     else:  # the clipped second step is a different update
         assert gap > 1e-4, gap
+
+
+def test_training_on_shared_draws_agrees_with_the_published_dgmc():
+    """The published DGMC itself (imported from `DGMC_SRC` or an installed `dgmc`,
+    unmodified) and ours, trained side by side as `benchmarks/dgmc_reference.py
+    --shared-draws` does: same init copied, same batches, ψ1 dropout 0.5, the reference's
+    own torch draws (dropout masks, random indicators) fed into ours. The two batch
+    losses agree at every step, so the trajectories are the same up to rounding."""
+    import os
+    import sys
+
+    from benchmarks import dgmc_reference as bench
+
+    src = os.environ.get("DGMC_SRC")
+    try:
+        DGMC, SplineCNN = bench.import_reference(src)
+    except ImportError as e:
+        pytest.skip(f"published DGMC not importable (set DGMC_SRC to a checkout): {e}")
+    finally:
+        if src and sys.path and sys.path[0] == src:
+            sys.path.pop(0)
+    train = _stack(_pairs(7) + _pairs(8))  # 6 pairs
+    cfg = dataclasses.replace(
+        CFG, psi1=dataclasses.replace(PSI1, dropout=0.5), nll_eps=EPS, train_steps=STEPS
+    )
+    params = jax.jit(dgmc.init, static_argnums=(1, 2))(jax.random.key(1), cfg, FEAT)
+    model = bench.build_reference(DGMC, SplineCNN, cfg, FEAT, 0)
+    bench.copy_into(model, params)
+    step, _ = bench.shared_trainer(cfg, train, model, params, lr=1e-2, clip=None, ref_clip=None)
+    order = common.batch_order(6, 3, 5, 0)
+    losses = np.asarray([step(order[i]) for i in range(5)])  # [steps, (ours, ref)]
+    np.testing.assert_allclose(losses[:, 0], losses[:, 1], rtol=1e-5, atol=1e-5)
+    assert np.ptp(losses[:, 1]) > 1e-3  # the weights moved: real steps were compared

@@ -141,7 +141,13 @@ def _nll_sum(s0: Array, sl: Array, tgt_mask: Array, corr: Array, cfg: Config) ->
 
 
 def loss_parts(
-    params: dict, pair: Pair, cfg: Config, *, key: Array, noise: Array | None = None
+    params: dict,
+    pair: Pair,
+    cfg: Config,
+    *,
+    key: Array,
+    noise: Array | None = None,
+    drop: tuple[Array, Array] | None = None,
 ) -> Array:
     """[2]: (Σ NLL of the true matches of S_0 and S_L, number of true matches), every
     valid node received; with `both_directions` both directions' sums and counts added.
@@ -149,13 +155,20 @@ def loss_parts(
     The reference's batch loss (NLL averaged over all matches of the batch) is
     Σ_pairs parts[0] / Σ_pairs parts[1]; `loss` is the per-pair ratio. noise: the random
     indicators, [L, O_col, r] (or [2, L, O, r] with `both_directions`, O_col = O_ego);
-    drawn from `key` when None. key also draws ψ1's training dropout.
+    drawn from `key` when None. key also draws ψ1's training dropout, unless `drop`
+    gives it: (ego, collaborator) masks [O, C] on the input of ψ1's final linear, 0 or
+    1 / (1 - dropout) (benchmarks/dgmc_reference.py feeds the reference's draws).
     """
     k_drop, k_a, k_b = jax.random.split(key, 3)
     ego, col = common.current_frame(pair.ego), common.current_frame(pair.collab)
     corr = common.true_matches(pair)  # [O_ego, O_col]
     n = jnp.sum(corr).astype(jnp.float32)
-    s0 = gcn_gm.logits(params["psi1"], pair, cfg.psi1, key=k_drop)  # [O_ego, O_col]
+    if drop is None:
+        s0 = gcn_gm.logits(params["psi1"], pair, cfg.psi1, key=k_drop)  # [O_ego, O_col]
+    else:
+        site = [None] * cfg.psi1.layers  # only the final linear's input is dropped
+        h_e = gcn_gm.embed(params["psi1"], ego, cfg.psi1, drop=site + [drop[0]])
+        s0 = h_e @ gcn_gm.embed(params["psi1"], col, cfg.psi1, drop=site + [drop[1]]).T
     o_ego, o_col = ego.mask.shape[0], col.mask.shape[0]
     if noise is None:
         noise_a = _noise(k_a, cfg.train_steps, o_col, cfg)
