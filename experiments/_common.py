@@ -298,8 +298,12 @@ def fmt(x: float, digits: int) -> str:
 
 
 def mean_std(values) -> str:
+    """ "mean ± std" (sample std) of the finite values; the value alone for one, "n/a"
+    for none (a single run has no spread to show)."""
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
     if not len(v):
         return "n/a"
-    return f"{v.mean():.4f} ± {v.std(ddof=1) if len(v) > 1 else 0.0:.4f}"
+    if len(v) == 1:
+        return f"{v[0]:.4f}"
+    return f"{v.mean():.4f} ± {v.std(ddof=1):.4f}"

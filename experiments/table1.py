@@ -277,11 +277,12 @@ def _rows(done: dict) -> list[dict]:
 def _note(args, argv, sizes, seeds, t0) -> str:
     return (
         f"Last command: `python experiments/table1.py {' '.join(argv or sys.argv[1:])}` "
-        f"({(time.perf_counter() - t0) / 60:.1f} min); sizes: {sizes}; seeds {seeds}. "
+        f"({(time.perf_counter() - t0) / 60:.1f} min); its sizes: {sizes}; seeds {seeds}. "
         "Merged from the finished parts in the .parts folder beside this file (one CSV "
         "per trained model, the references and the floor of each scenario). Direction "
         "collaborator -> ego (the paper's), k = 4 nodes per round, 3 rounds; mean ± std "
-        "over training seeds; tau chosen on each scenario's validation split."
+        "over training seeds (a single value: one seed so far; the seeds of each cell are in "
+        "the t-test table); tau chosen on each scenario's validation split."
     )
 
 
