@@ -218,6 +218,23 @@ def stack_graphs(graphs: list[STGraph]) -> STGraph:
     return STGraph(*(np.stack(field) for field in zip(*graphs, strict=True)))
 
 
+def last_frames(g: STGraph, t: int) -> STGraph:
+    """The window's last `t` frames, of one graph [T, O] or a batch [..., T, O] (NumPy
+    or memory-mapped: a view, nothing is copied).
+
+    Exactly what `slot_window` builds from the last `t` frames: slots are ranked by the
+    latest frame a track is seen in, so the tracks of the last `t` frames hold the first
+    slots in the same order, overflow included, and a slot seen only earlier is left
+    fully masked (padding).
+    """
+    have = g.mask.shape[-2]
+    if not 1 <= t <= have:
+        raise ValueError(f"cannot take the last {t} frames of a window of {have}")
+    axis = g.mask.ndim - 2
+    cut = (slice(None),) * axis + (slice(have - t, None),)
+    return STGraph(*(a[cut] for a in g))
+
+
 def pad_graph(g: STGraph, t_max: int, o_max: int) -> STGraph:
     """Pad a (NumPy) graph with masked frames in front and masked slots at the end."""
     t, o = g.mask.shape

@@ -36,6 +36,7 @@ from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
 from acoid_jax.embedding import embed_split
+from acoid_jax.graph import last_frames
 from acoid_jax.metrics import DIRECTIONS, Metrics
 from acoid_jax.sharing import PairEmbeddings
 
@@ -55,14 +56,33 @@ def splits(
 ) -> dict[str, data_lib.PairData]:
     """{split: PairData}: of the built dataset folder `data` (`names`, default every split
     of its manifest), or of `cfg`'s scenario, simulated and built where missing
-    (`dataset.build`, cached under `data.cache`)."""
+    (`dataset.build`, cached under `data.cache`).
+
+    A dataset built with a longer window than `cfg.data.window` = T gives its last T
+    frames (`graph.last_frames`: the same graphs a rebuild at T would give), so one
+    dataset serves every shorter window; a shorter one is a DataError."""
     if data is None:
         from acoid_jax import dataset  # the command's library part; it runs SUMO
 
         data, _ = dataset.build(cfg, None, log=log)
     if names is None:
         names = list(data_lib.read_manifest(Path(data)).get("splits", {}))
-    return eval_inputs.load_splits(data, names)[0]
+    got = eval_inputs.load_splits(data, names)[0]
+    if cfg is None or not got:
+        return got
+    want, have = cfg.data.window, next(iter(got.values())).ego.mask.shape[1]
+    if want > have:
+        raise data_lib.DataError(
+            f"dataset {data} holds windows of {have} frames; data.window = {want} needs a "
+            "dataset built with at least that many"
+        )
+    if want < have:
+        log(f"dataset {data}: windows of {have} frames, using the last {want} (data.window)")
+        got = {
+            k: d._replace(ego=last_frames(d.ego, want), collab=last_frames(d.collab, want))
+            for k, d in got.items()
+        }
+    return got
 
 
 def operating_point(cfg: config_lib.Config) -> np.ndarray:

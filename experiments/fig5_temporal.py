@@ -2,8 +2,11 @@
 
     python experiments/fig5_temporal.py             # normal-1, T = 1..8, seeds 0,1,2
     python experiments/fig5_temporal.py --quick     # T = 1, 3; seed 0; tiny sizes
+    python experiments/fig5_temporal.py --data data/cache/normal-1-<hash> --windows 1,3,5
 
-For each T the dataset is rebuilt from the same logs with `data.window = T`, our model
+
+For each T the dataset is rebuilt from the same logs with `data.window = T` (with `--data`,
+the last T frames of that built dataset's windows: the same graphs), our model
 is trained once per seed, τ chosen on validation and the test run scored at k = 4, R = 3.
 One seed's spread in Table I (BIS ± 0.1) is as large as the differences between windows,
 so the figure is the mean ± std over seeds. Writes experiments/results/
@@ -45,6 +48,7 @@ def main(argv=None) -> int:
     p.add_argument("--windows", default=None, help="comma list (default 1..8; quick 1,3)")
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick 0)")
     p.add_argument("--tag", default=None, help="output name (default fig5_temporal[-quick])")
+    p.add_argument("--data", default=None, help="a built dataset of --scenario, window >= max T")
     args = C.parse(p, argv)
     cli.enable_compile_cache()
     windows = [
@@ -63,7 +67,7 @@ def main(argv=None) -> int:
             cache=work / "cache",
             extra=["--data.window", str(t)],
         )
-        splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
+        splits = pipeline.splits(cfg, args.data, log=lambda s: print("   ", s))
         for seed in seeds:
             run_dir = work / "runs" / tag / f"T{t}-s{seed}"
             got = C.ours_rows(cfg, splits, run_dir, seed)

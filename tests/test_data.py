@@ -110,6 +110,32 @@ def test_overflow_is_counted(tiny):
     assert "overflow drops" in data.summary_line("train", counts)
 
 
+@pytest.mark.parametrize("slots", [24, 4])  # 4: with overflow drops
+def test_last_frames_of_a_longer_window_equal_a_rebuild(tiny, slots):
+    """One dataset at T = 5 serves every shorter window: its last 3 frames are bitwise
+    the graphs built at T = 3 (same pairs, slots, overflow)."""
+    from acoid_jax.graph import last_frames
+
+    cfg, logs = tiny
+    long = C.apply_overrides(cfg, ["--data.slots", str(slots), "--data.window", "5"]).data
+    short = C.apply_overrides(cfg, ["--data.slots", str(slots), "--data.window", "3"]).data
+    a, _ = data.pairs_from_log(logs["train"][0], long, run=0)
+    b, _ = data.pairs_from_log(logs["train"][0], short, run=0)
+    assert len(a) == len(b) > 0
+    differs = 0
+    for (ea, ca, *pa), (eb, cb, *pb) in zip(a, b, strict=True):
+        assert pa == pb
+        for ga, gb in ((ea, eb), (ca, cb)):
+            differs += bool(ga.mask[:2].any())
+            for x, y in zip(last_frames(ga, 3), gb, strict=True):
+                np.testing.assert_array_equal(x, y)
+    assert differs > 0  # the first two frames held something the short window drops
+    batch = data.stack_pairs(a)
+    assert last_frames(batch.ego, 3).mask.shape == (len(a), 3, slots)
+    with pytest.raises(ValueError, match="last 6 frames"):
+        last_frames(batch.ego, 6)
+
+
 def test_overlapping_splits_rejected(tiny):
     cfg, _ = tiny
     bad = C.apply_overrides(cfg, ["--data.val_seeds", "0"])

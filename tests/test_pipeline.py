@@ -14,7 +14,7 @@ from acoid_jax.baselines import gcn_gm, protocol
 from acoid_jax.embedding import embed_split
 
 MODEL = config.ModelConfig(in_proj=16, width=16, heads=2, layers=1)
-DATA = config.DataConfig(features="appearance")  # synthetic features are all appearance
+DATA = config.DataConfig(features="appearance", window=3)  # as the synthetic pairs below
 CFG = config.Config(
     data=DATA,
     model=MODEL,
@@ -175,3 +175,17 @@ def test_splits_of_a_built_dataset(setup, tmp_path):
     assert list(got) == ["train", "val", "test"]
     assert got["val"].size == setup["splits"]["val"].size
     assert list(pipeline.splits(CFG, tmp_path / "ds", ["test"])) == ["test"]
+
+
+def test_splits_take_the_last_frames_of_a_longer_window(setup, tmp_path):
+    data.write_dataset(tmp_path / "ds", setup["splits"], DATA, "synthetic")
+    have = setup["splits"]["val"].ego.mask.shape[1]
+    said = []
+    short = config.apply_overrides(CFG, ["--data.window", str(have - 1)])
+    got = pipeline.splits(short, tmp_path / "ds", ["val"], log=said.append)["val"]
+    assert got.ego.mask.shape[1] == got.collab.feat.shape[1] == have - 1
+    np.testing.assert_array_equal(got.ego.feat, setup["splits"]["val"].ego.feat[:, 1:])
+    assert "using the last" in said[0]
+    long = config.apply_overrides(CFG, ["--data.window", str(have + 1)])
+    with pytest.raises(data.DataError, match=f"windows of {have} frames"):
+        pipeline.splits(long, tmp_path / "ds", ["val"])
