@@ -24,6 +24,7 @@ choosing τ, for every method.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -146,13 +147,17 @@ def fit(
     out: str | Path | None = None,
     steps: int | None = None,
     lr: float | None = None,
+    options: Mapping[str, Any] | None = None,
 ) -> Ours | Baseline:
     """Train method `name` ("ours" or a baseline) on `data["train"]` with `seed`.
 
     Ours: `training.train` with train.seed = seed into the run folder `out` (validated on
-    `data["val"]` where given). A baseline: `baselines.fit` at its published defaults,
-    train.batch pairs per step, `steps` (default train.steps: the same budget as ours) and
-    `lr` (default train.lr)."""
+    `data["val"]` where given). A baseline: `baselines.fit` at its defaults (`options`:
+    fields of its Config to change), train.batch pairs per step, `steps` (default
+    train.steps: the same budget as ours) and `lr` (default train.lr). A baseline that
+    rejects uncertain queries (BDGM) gets its rejection threshold chosen on `data["val"]`
+    where given, jointly with τ at the operating point (`protocol.choose_reject`), unless
+    `options` sets it."""
     if name == "ours":
         if out is None:
             raise ValueError("fit('ours', ...) needs out= (the run folder)")
@@ -162,7 +167,8 @@ def fit(
     if name not in baselines.BASELINES:
         raise ValueError(f"unknown method {name!r}; allowed: ours, {', '.join(BASELINE_NAMES)}")
     module = baselines.BASELINES[name]
-    bcfg = module.Config()
+    options = dict(options or {})
+    bcfg = dataclasses.replace(module.Config(), **options)
     fitted = baselines.fit(
         module,
         bcfg,
@@ -172,6 +178,12 @@ def fit(
         lr=cfg.train.lr if lr is None else lr,
         seed=seed,
     )
+    if hasattr(module, "reject") and "reject_threshold" not in options and "val" in data:
+        point, val = operating_point(cfg), data["val"].pair
+        u, _, _ = protocol.choose_reject(
+            module, fitted.params, bcfg, val, point, seed=seed + 1, k_max=cfg.sharing.k_max
+        )
+        bcfg = dataclasses.replace(bcfg, reject_threshold=u)
     return Baseline(name, module, bcfg, fitted.params)
 
 

@@ -38,7 +38,9 @@ METHODS = ("ours", "ours_ne", "gcn_gm", "dgmc", "bdgm")
 METRICS = pipeline.METRICS
 REFERENCE_METHODS = ("ref_appearance", "ref_appearance_mean")  # learning-free rows
 DIAGNOSTICS = ("node_acc", "retrieval_auc")
-BASELINE_DIAGNOSTICS = ("val_node_acc",)  # a baseline's node accuracy on validation too
+# a baseline's node accuracy on validation too, and BDGM's rejection threshold (chosen on
+# validation by pipeline.fit; empty for the others)
+BASELINE_DIAGNOSTICS = ("val_node_acc", "reject_threshold")
 
 # The presets, as config values on the library defaults.
 SIZES = {
@@ -202,7 +204,13 @@ def baseline_row(name: str, cfg, splits, seed: int, args, *, log=print) -> dict:
     row = s.row()  # with the node accuracy (no budget) ours and the references report
     val = splits["val"].pair
     row["val_node_acc"] = protocol.node_accuracy(fitted.module, fitted.params, fitted.cfg, val)
-    log(f"    {name} (seed {seed}): {time.perf_counter() - t0:.0f} s, tau={s.tau.value:.3f}")
+    reject = getattr(fitted.cfg, "reject_threshold", None)
+    if reject is not None:
+        row["reject_threshold"] = reject
+    log(
+        f"    {name} (seed {seed}): {time.perf_counter() - t0:.0f} s, tau={s.tau.value:.3f}"
+        + ("" if reject is None else f", rejection threshold {reject:.1f}")
+    )
     return row
 
 

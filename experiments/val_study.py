@@ -5,6 +5,9 @@
     python experiments/val_study.py --data data/cache/normal-2-<hash> --steps 800 \\
         --batch 32 "contrastive=--train.loss contrastive" "paper=--train.loss paper"
 
+    python experiments/val_study.py --method gcn_gm --data data/cache/normal-3-<hash> \
+        --steps 1600 --batch 32 "base=" "distance=pseudo=distance" "drop0=dropout=0.0"
+
 Each variant is NAME=OVERRIDES (config overrides on top of the Table I settings of
 `_common.scenario_config`). The model is trained on the training runs (or on the train
 split of a dataset built by `python -m acoid_jax.dataset`, `--data DIR`), and τ, the
@@ -12,19 +15,24 @@ metrics and the budget-free diagnostics (node accuracy, retrieval AUC) come from
 validation run (k = 4, R = 3, collaborator -> ego): only the
 comparison between variants counts, never the test run — this is how settings are
 chosen without tuning on test data. Variants that override `--data.*` rebuild the
-dataset. Prints one JSON row per (variant, seed) and writes
+dataset. With `--method` a baseline (gcn_gm, dgmc, bdgm), a variant's overrides are
+FIELD=VALUE settings of that baseline's Config instead, trained for train.steps with
+train.batch and train.lr (the budget ours gets) and scored on the validation run with
+random query nodes (the protocol); BDGM's rejection threshold is chosen there too.
+Prints one JSON row per (variant, seed) and writes
 experiments/results/val_study-SCENARIO.csv.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 
 import _common as C
 
-from acoid_jax import cli, pipeline
+from acoid_jax import baselines, cli, pipeline
 from acoid_jax import config as config_lib
 
 
@@ -36,6 +44,28 @@ def variants(specs: list[str]) -> dict[str, list[str]]:
     return out
 
 
+def baseline_options(name: str, settings: list[str]) -> dict:
+    """{field: value} of FIELD=VALUE settings, typed by the baseline Config's defaults."""
+    defaults = dataclasses.asdict(baselines.BASELINES[name].Config())
+    out = {}
+    for item in settings:
+        field, _, value = item.partition("=")
+        if field not in defaults or not value or isinstance(defaults[field], dict):
+            raise SystemExit(f"{name}: expected FIELD=VALUE of {sorted(defaults)}, got {item!r}")
+        kind = type(defaults[field])
+        out[field] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return out
+
+
+def baseline_row(name: str, cfg, splits, seed: int, options: dict) -> dict:
+    """A baseline trained on the train split with `options`, scored on validation."""
+    fitted = pipeline.fit(name, cfg, splits, seed=seed, options=options)
+    got = pipeline.score(fitted, cfg, splits, split="val", seed=seed)
+    row = {k: got.row()[k] for k in ("precision", "recall", "f1", "bis", "tau")}
+    row["node_acc"] = got.diagnostics["node_acc"]
+    return row | {"reject_threshold": getattr(fitted.cfg, "reject_threshold", "")}
+
+
 def main(argv=None) -> int:
     p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-1")
@@ -43,6 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--references", action="store_true", help="also score the learning-free cues")
     p.add_argument("--tag", default=None, help="names the CSV (default: the scenario)")
+    p.add_argument("--method", default="ours", choices=("ours", *pipeline.BASELINE_NAMES))
     p.add_argument("variant", nargs="+", help="NAME=OVERRIDES, e.g. 'sun=--train.loss sun'")
     args = C.parse(p, argv)
     cli.enable_compile_cache()
@@ -54,11 +85,19 @@ def main(argv=None) -> int:
     rows = []
     for name, extra in variants(args.variant).items():
         for seed in [int(s) for s in args.seeds.split(",")]:
+            t0 = time.perf_counter()
+            if args.method != "ours":
+                options = baseline_options(args.method, extra)
+                splits = pipeline.splits(base, args.data, ("train", "val"), log=print)
+                row = {"variant": name, "overrides": " ".join(extra), "seed": seed}
+                row |= baseline_row(args.method, base, splits, seed, options)
+                rows.append(row | {"seconds": round(time.perf_counter() - t0, 1)})
+                print(json.dumps(rows[-1]), flush=True)
+                continue
             cfg = config_lib.apply_overrides(base, [*extra, "--train.seed", str(seed)])
             splits = pipeline.splits(
                 cfg, args.data, ("train", "val"), log=lambda s: print("   ", s)
             )
-            t0 = time.perf_counter()
             run = work / "runs" / "val_study" / f"{args.scenario}-{name}-s{seed}"
             # trained without a look at the validation run, then scored on it
             ours = pipeline.fit("ours", cfg, {"train": splits["train"]}, seed=seed, out=run)

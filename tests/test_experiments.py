@@ -133,6 +133,22 @@ def test_val_study_smoke(tmp_path):
     for r in got:
         assert 0.0 <= float(r["ours_f1"]) <= 1.0 and 0.0 <= float(r["ours_ne_f1"]) <= 1.0
     assert '"variant": "pool1"' in out
+    # a baseline's variants are settings of its Config, BDGM's rejection chosen on val
+    out = run(
+        "val_study.py",
+        *("--quick", "--scenario", "normal-1", "--seeds", "0", "--seconds", "6"),
+        *("--steps", "3", "--method", "bdgm", "--tag", "bdgm"),
+        *("--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
+        "base=",
+        "distance=pseudo=distance mc_samples=2 cat=false",
+    )
+    got = rows(tmp_path / "r" / "val_study-bdgm.csv")
+    assert [r["variant"] for r in got] == ["base", "distance"]
+    for r in got:
+        assert 0.0 <= float(r["f1"]) <= 1.0 and 0.0 <= float(r["node_acc"]) <= 1.0
+        assert 0.0 < float(r["reject_threshold"]) <= 1.0
+    with pytest.raises(AssertionError, match="expected FIELD=VALUE of"):
+        run("val_study.py", "--quick", "--method", "gcn_gm", "bad=nope=1")
 
 
 POSE_ARGS = ("--scenarios", "normal-1", "--seeds", "0", "--seconds", "6", "--steps", "3")

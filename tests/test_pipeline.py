@@ -5,6 +5,8 @@ meaningless; what is tested is where τ comes from and that every method goes th
 same path). Shapes are those of tests/test_evaluate.py (budgets 2 x 2 rounds).
 """
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -167,6 +169,24 @@ def test_fit_trains_ours_and_a_baseline(setup, tmp_path):
     assert isinstance(base, pipeline.Baseline) and base.name == "gcn_gm"
     with pytest.raises(ValueError, match="unknown method"):
         pipeline.fit("nope", CFG, splits, seed=0)
+
+
+def test_fit_takes_baseline_options_and_chooses_bdgm_rejection_on_val(setup):
+    splits, small = setup["splits"], {"width": 8, "kernel_size": 3, "mc_samples": 2}
+    got = pipeline.fit("bdgm", CFG, splits, seed=1, steps=1, options=small)
+    assert got.cfg.width == 8 and got.params["net"]["final"]["w"].shape[-1] == 8
+    u, tau, _ = protocol.choose_reject(
+        got.module, got.params, dataclasses.replace(got.cfg, reject_threshold=1.0),
+        splits["val"].pair, pipeline.operating_point(CFG), seed=2, k_max=32,
+    )  # fmt: skip
+    assert got.cfg.reject_threshold == u and u in protocol.REJECT_GRID
+    assert pipeline.choose_tau(got, CFG, splits, seed=1).value == tau  # the joint choice's τ
+    fixed = pipeline.fit(
+        "bdgm", CFG, splits, seed=1, steps=1, options=small | {"reject_threshold": 0.7}
+    )
+    assert fixed.cfg.reject_threshold == 0.7  # set by the caller: not chosen
+    no_val = pipeline.fit("bdgm", CFG, {"train": splits["train"]}, seed=1, steps=1, options=small)
+    assert no_val.cfg.reject_threshold == 1.0
 
 
 def test_splits_of_a_built_dataset(setup, tmp_path):

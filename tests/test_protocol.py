@@ -1,5 +1,6 @@
 """The baselines' bandwidth protocol: random query nodes, one metrics code path."""
 
+import dataclasses
 import types
 from typing import NamedTuple
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from acoid_jax import data, graph, metrics, sharing
-from acoid_jax.baselines import protocol
+from acoid_jax.baselines import bdgm, protocol
 from acoid_jax.matching import choose_threshold
 
 
@@ -108,7 +109,8 @@ def test_traced_arguments_give_the_results_of_baked_in_constants(pairs):
         return jax.jit(jax.vmap(per_pair))
 
     cand = baked(lambda p, k: protocol._candidates(mod, params, cfg, p, budgets, k, k_max))
-    prob, _, _ = cand(pairs, keys)
+    prob, _, unc, _ = cand(pairs, keys)
+    assert not np.asarray(unc).any()  # a module that does not reject: no uncertainty
     pos = np.sort(np.asarray(prob)[np.asarray(prob) > 0])
     edge = float(pos[len(pos) // 2])  # exactly a last-round probability
     above = float(np.nextafter(np.float32(edge), np.float32(1)))
@@ -134,7 +136,7 @@ def test_traced_arguments_give_the_results_of_baked_in_constants(pairs):
     _assert_same(got, ref(pairs, keys, held))
 
     vkeys = jax.random.split(jax.random.key(1), n)  # choose_tau's default seed 1
-    p, c, g = cand(pairs, vkeys)
+    p, c, _, g = cand(pairs, vkeys)
     want = float(choose_threshold(p, c, int(g.sum())).tau)
     assert protocol.choose_tau(mod, params, cfg, pairs, budgets, k_max=k_max, batch=n) == want
 
@@ -189,3 +191,23 @@ def test_node_accuracy_is_ours_diagnostic_for_a_baseline():
     for batch in (4, 11, 64):
         got = protocol.node_accuracy(sim, None, None, pairs, batch=batch)
         assert got == pytest.approx(hits / count, abs=1e-7)
+
+
+def test_choose_reject_searches_rejection_and_tau_jointly(pairs):
+    """BDGM's rejection threshold and τ chosen together: each grid point agrees with
+    choose_tau of the module rejecting inside `probs` at that threshold, and the best
+    of the grid is kept (ties: the first, least rejecting)."""
+    cfg = bdgm.Config(width=8, kernel_size=3, dropout=0.2, mc_samples=3)
+    params = jax.jit(bdgm.init, static_argnums=(1, 2))(jax.random.key(2), cfg, 4)
+    budgets, n = np.array([2, 2]), int(pairs.ego.mask.shape[0])
+    kw = {"k_max": 6, "batch": n}
+    f1s = []
+    for u in (1.0, 0.9, 0.8):
+        u_got, tau, f1 = protocol.choose_reject(bdgm, params, cfg, pairs, budgets, grid=(u,), **kw)
+        inside = dataclasses.replace(cfg, reject_threshold=u)
+        assert u_got == u
+        assert tau == protocol.choose_tau(bdgm, params, inside, pairs, budgets, **kw)
+        f1s.append(f1)
+    assert len(set(f1s)) > 1  # rejection changed what is predicted
+    u, _, f1 = protocol.choose_reject(bdgm, params, cfg, pairs, budgets, grid=(1.0, 0.9, 0.8), **kw)
+    assert f1 == max(f1s) and u == (1.0, 0.9, 0.8)[f1s.index(max(f1s))]

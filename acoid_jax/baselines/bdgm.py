@@ -44,6 +44,7 @@ class Config:
     reject_threshold: float = 1.0  # reject columns with uncertainty above it (1.0: none)
     outlier_weight: float = 0.1  # KL(uniform || P) weight on non-covisible nodes
     both_directions: bool = True  # train on col->ego and ego->col of every pair
+    init: str = "glorot"  # or "pyg": PyG / torch draws
 
     def __post_init__(self):
         if self.uncertainty not in UNCERTAINTIES:
@@ -66,6 +67,7 @@ def net_config(cfg: Config) -> gcn_gm.Config:
         radius=cfg.radius,
         cat=cfg.cat,
         dropout=0.0,
+        init=cfg.init,
     )
 
 

@@ -32,11 +32,15 @@ class Config:
     cat: bool = True  # concatenate [x, h_1, ..., h_L] before the final linear
     dropout: float = 0.5  # before the final linear, training only (DGMC: 0.5)
     both_directions: bool = True  # train on col->ego and ego->col of every pair
+    init: str = "glorot"  # or "pyg": PyG / torch draws (DGMC's ψ1 follows DGMC's own init)
 
 
 def init(key: Array, cfg: Config, feat_dim: int) -> dict:
     p = common.n_basis(cfg.pseudo, cfg.kernel_size)
-    return {"net": common.spline_net_init(key, feat_dim, cfg.width, cfg.layers, p, cat=cfg.cat)}
+    net = common.spline_net_init(
+        key, feat_dim, cfg.width, cfg.layers, p, cat=cfg.cat, init=cfg.init
+    )
+    return {"net": net}
 
 
 def embed(params: dict, frame: common.Frame, cfg: Config, *, drop=None) -> Array:

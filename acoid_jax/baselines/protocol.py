@@ -15,6 +15,7 @@ number of rounds, pair shape or batch size is a new shape and traces once more).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -75,21 +76,34 @@ def pair_counts(
     return counts_given_sent(module, params, cfg, pair, res, k_prob, tau)
 
 
+def _probs_and_uncertainty(module, params, pair: Pair, held, cfg, key):
+    """(`module.probs` [O_own, O_sent], uncertainty [O_sent]): a module that rejects
+    uncertain columns (BDGM's `predict` / `reject`) gives its uncertainty, others 0."""
+    if not hasattr(module, "predict"):
+        y = module.probs(params, pair, held, cfg, key=key)
+        return y, jnp.zeros(y.shape[1], y.dtype)
+    mean, unc = module.predict(params, pair, held, cfg, key=key)
+    return module.reject(mean, unc, cfg.reject_threshold), unc
+
+
 def _candidates(module, params, cfg, pair: Pair, budgets, key, k_max: int):
-    """Validation candidates after the last round: (prob [2, O], correct [2, O], n_gt)."""
+    """Validation candidates after the last round: (prob [2, O], correct [2, O],
+    uncertainty [2, O], n_gt)."""
     emb = _stub_embeddings(pair)
     k_share, k_prob = jax.random.split(key)
     res = sharing.share(emb, budgets, policy="random", key=k_share, k_max=k_max)
     sc, se = res.sent_col[-1], res.sent_ego[-1]
-    probs, correct = [], []
+    probs, correct, uncs = [], [], []
     for p, held, recv, send in ((pair, sc, emb.ego, emb.col), (swap(pair), se, emb.col, emb.ego)):
-        m = _match(module.probs(params, p, held, cfg, key=k_prob), held, 0.0)
+        y, unc = _probs_and_uncertainty(module, params, p, held, cfg, k_prob)
+        m = _match(y, held, 0.0)
         same = same_object(recv.obj, recv.mask, send.obj, send.mask)
         hit = jnp.take_along_axis(same, m.best[None, :], axis=0)[0]
         probs.append(jnp.where(held, m.prob, 0.0))
         correct.append(held & hit)
+        uncs.append(jnp.where(held, unc, 0.0))
     n_gt = 2 * jnp.sum(same_object(emb.ego.obj, emb.ego.mask, emb.col.obj, emb.col.mask))
-    return jnp.stack(probs), jnp.stack(correct), n_gt
+    return jnp.stack(probs), jnp.stack(correct), jnp.stack(uncs), n_gt
 
 
 def node_hits(module, params, cfg, pair: Pair, key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -178,23 +192,63 @@ def _tau(tau) -> jax.Array:
     return jnp.asarray(tau, float)
 
 
-def choose_tau(
-    module, params, cfg, pairs: Pair, budgets, *, seed: int = 1, k_max: int = 32, batch: int = 64
-) -> float:
-    """τ with the best F1 on validation pairs (a batched Pair [P, ...])."""
+def _gather_candidates(module, params, cfg, pairs: Pair, budgets, seed, k_max, batch):
+    """(prob, correct, uncertainty: [P, 2, O], n_gt) of validation pairs [P, ...]."""
     fn = _program("candidates", module, cfg, k_max)
     b = jnp.asarray(budgets, jnp.int32)
     n = int(pairs.ego.mask.shape[0])
     keys = jax.random.split(jax.random.key(seed), n)
-    probs, correct, n_gt = [], [], 0
+    probs, correct, uncs, n_gt = [], [], [], 0
     for chunk in padded_chunks(n, batch):
-        p, c, g = fn(params, _take(pairs, chunk.index), keys[chunk.index], b, _tau(0.0))
+        p, c, u, g = fn(params, _take(pairs, chunk.index), keys[chunk.index], b, _tau(0.0))
         w = jnp.asarray(chunk.real)
         probs.append(jnp.where(w[:, None, None], p, 0.0))
         correct.append(c & w[:, None, None])
+        uncs.append(u)
         n_gt += int(jnp.sum(jnp.where(w, g, 0)))
-    choice = choose_threshold(jnp.concatenate(probs), jnp.concatenate(correct), n_gt)
-    return float(choice.tau)
+    return jnp.concatenate(probs), jnp.concatenate(correct), jnp.concatenate(uncs), n_gt
+
+
+def choose_tau(
+    module, params, cfg, pairs: Pair, budgets, *, seed: int = 1, k_max: int = 32, batch: int = 64
+) -> float:
+    """τ with the best F1 on validation pairs (a batched Pair [P, ...])."""
+    prob, correct, _, n_gt = _gather_candidates(
+        module, params, cfg, pairs, budgets, seed, k_max, batch
+    )
+    return float(choose_threshold(prob, correct, n_gt).tau)
+
+
+REJECT_GRID = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)  # normalised uncertainty
+
+
+def choose_reject(
+    module,
+    params,
+    cfg,
+    pairs: Pair,
+    budgets,
+    *,
+    grid=REJECT_GRID,
+    seed: int = 1,
+    k_max: int = 32,
+    batch: int = 64,
+) -> tuple[float, float, float]:
+    """(rejection threshold, τ, F1): the pair of thresholds of a rejecting module (BDGM)
+    with the best F1 on validation pairs, searched jointly over `grid` × τ from one
+    pass of candidates (the same draws `choose_tau` makes); ties keep the earlier (by
+    default: the larger, less rejecting) threshold."""
+    keep_all = dataclasses.replace(cfg, reject_threshold=1.0)
+    prob, correct, unc, n_gt = _gather_candidates(
+        module, params, keep_all, pairs, budgets, seed, k_max, batch
+    )
+    best = None
+    for u in grid:
+        kept = unc <= u
+        ch = choose_threshold(jnp.where(kept, prob, 0.0), correct & kept, n_gt)
+        if best is None or float(ch.f1) > best[2]:
+            best = (float(u), float(ch.tau), float(ch.f1))
+    return best
 
 
 def evaluate(
