@@ -1,6 +1,10 @@
 """Throughput of jit(vmap(model.embed)) in graphs/s, against this machine's matmul peak.
 
     python benchmarks/embed_throughput.py [--batches 1 64 256 1024] [--sizes paper small]
+    python benchmarks/embed_throughput.py --batches 64 256 --chunks 0 32 64  # issue 13
+
+`--chunks`: 0 is the plain jit(vmap(embed)); C > 0 embeds the batch as chunks of C
+graphs in one program (`acoid_jax.chunking.chunked_vmap`), measured side by side.
 
 Sizes: "paper" (T=5, O=32, F=64 -> 256, width 128, 4 heads, 3 layers) and "small"
 (width 64, 2 layers). Compile time is reported apart; steady state is timed with
@@ -26,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import model
+from acoid_jax.chunking import chunked_vmap
 from acoid_jax.config import ModelConfig
 from acoid_jax.graph import STGraph
 
@@ -79,17 +84,23 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", float("nan")))
 
 
-def bench(cfg: ModelConfig, batch: int, min_time: float) -> dict:
+def bench(cfg: ModelConfig, batch: int, min_time: float, chunk: int = 0) -> dict:
     params = model.init(jax.random.key(0), cfg, F)
     graphs = random_batch(jax.random.key(batch), batch)
-    fn = jax.jit(jax.vmap(lambda p, g: model.embed(p, g, cfg), in_axes=(None, 0)))
+    fn = jax.jit(lambda p, g: chunked_vmap(lambda x: model.embed(p, x, cfg), chunk)(g))
     t0 = time.perf_counter()
     compiled = fn.lower(params, graphs).compile()
     compile_s = time.perf_counter() - t0
-    flops = _flops(compiled) / batch
+    if chunk:  # XLA's cost analysis counts a loop body once: count one plain chunk
+        plain = jax.jit(jax.vmap(lambda p, g: model.embed(p, g, cfg), in_axes=(None, 0)))
+        flops = _flops(plain.lower(params, jax.tree.map(lambda a: a[:chunk], graphs)).compile())
+        flops /= chunk
+    else:
+        flops = _flops(compiled) / batch
     wall, cpu = _timeit(compiled, params, graphs, min_time=min_time)
     return {
         "batch": batch,
+        "chunk": chunk,
         "compile_s": compile_s,
         "graphs_per_s": batch / wall,
         "graphs_per_cpu_s": batch / cpu,
@@ -103,6 +114,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     ap.add_argument("--batches", nargs="+", type=int, default=[1, 64, 256, 1024])
+    ap.add_argument("--chunks", nargs="+", type=int, default=[0], help="0: plain vmap")
     ap.add_argument("--min-time", type=float, default=2.0, help="seconds timed per point")
     ap.add_argument("--out", default="benchmarks/results/embed_throughput.json")
     ap.add_argument(
@@ -123,9 +135,11 @@ def main(argv=None) -> int:
     print(" ".join(f"{k}={v}" for k, v in info.items()))
     rows = []
     for size in args.sizes:
-        for batch in args.batches:
+        for batch, chunk in ((b, c) for b in args.batches for c in args.chunks):
+            if 0 < batch <= chunk:
+                continue  # the plain vmap again
             peak, peak_cpu = matmul_peak()  # re-measured beside every point: the load drifts
-            row = {"size": size, **bench(SIZES[size], batch, args.min_time)}
+            row = {"size": size, **bench(SIZES[size], batch, args.min_time, chunk)}
             row["peak_gflop_per_s"], row["peak_gflop_per_cpu_s"] = peak, peak_cpu
             row["frac_peak"] = row["gflop_per_s"] / peak
             row["frac_peak_cpu"] = row["gflop_per_cpu_s"] / peak_cpu
@@ -133,7 +147,7 @@ def main(argv=None) -> int:
             row["graphs_per_s_at_nominal_peak"] = row["graphs_per_s"] * args.nominal_peak / peak
             rows.append(row)
             print(
-                f"{size:6s} B={batch:5d} {row['graphs_per_s']:8.1f} graphs/s "
+                f"{size:6s} B={batch:5d} chunk={chunk:3d} {row['graphs_per_s']:8.1f} graphs/s "
                 f"({row['graphs_per_cpu_s']:7.1f}/CPU-s) {row['mflop_per_graph']:6.1f} MFLOP/graph "
                 f"{100 * row['frac_peak']:4.1f}% of peak {peak:5.1f} GFLOP/s "
                 f"({100 * row['frac_peak_cpu']:4.1f}% per CPU-s) "
