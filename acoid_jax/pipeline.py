@@ -25,6 +25,8 @@ choosing τ, for every method.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -32,7 +34,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from acoid_jax import baselines, coid_eval, diagnostics, eval_inputs, training
+from acoid_jax import baselines, checkpoint, coid_eval, diagnostics, eval_inputs, stepper, training
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
@@ -157,7 +159,8 @@ def fit(
     train.steps: the same budget as ours) and `lr` (default train.lr). A baseline that
     rejects uncertain queries (BDGM) gets its rejection threshold chosen on `data["val"]`
     where given, jointly with τ at the operating point (`protocol.choose_reject`), unless
-    `options` sets it."""
+    `options` sets it. With `out`, a baseline's training writes and resumes a run folder
+    there (a finished run of the same settings is loaded, not retrained)."""
     if name == "ours":
         if out is None:
             raise ValueError("fit('ours', ...) needs out= (the run folder)")
@@ -169,15 +172,14 @@ def fit(
     module = baselines.BASELINES[name]
     options = dict(options or {})
     bcfg = dataclasses.replace(module.Config(), **options)
-    fitted = baselines.fit(
-        module,
-        bcfg,
-        data["train"],
-        steps=cfg.train.steps if steps is None else steps,
-        batch=cfg.train.batch,
-        lr=cfg.train.lr if lr is None else lr,
-        seed=seed,
-    )
+    how = {
+        "steps": cfg.train.steps if steps is None else steps,
+        "batch": cfg.train.batch,
+        "lr": cfg.train.lr if lr is None else lr,
+        "seed": seed,
+    }
+    run, resume = (None, False) if out is None else _baseline_run(out, name, bcfg, data, how)
+    fitted = baselines.fit(module, bcfg, data["train"], **how, run=run, resume=resume)
     if hasattr(module, "reject") and "reject_threshold" not in options and "val" in data:
         point, val = operating_point(cfg), data["val"].pair
         u, _, _ = protocol.choose_reject(
@@ -185,6 +187,33 @@ def fit(
         )
         bcfg = dataclasses.replace(bcfg, reject_threshold=u)
     return Baseline(name, module, bcfg, fitted.params)
+
+
+def _baseline_run(out, name: str, bcfg, data, how: dict) -> tuple[stepper.Run, bool]:
+    """(the run folder `out` of a baseline's training, whether to resume it): a folder
+    holding a checkpoint of the same baseline, settings, training data and seed resumes
+    (a finished one is loaded, nothing trained); of another run, it is an error."""
+    train = data["train"]
+    digest = hashlib.sha256(np.asarray(train.run).tobytes() + np.asarray(train.step).tobytes())
+    meta = {
+        "baseline": name,
+        "config": json.loads(json.dumps(dataclasses.asdict(bcfg))),
+        **how,
+        "train_pairs": train.size,
+        "train_digest": digest.hexdigest()[:16],
+        "feat_dim": int(train.ego.feat.shape[-1]),
+    }
+    out, ckpt = Path(out), Path(out) / stepper.CHECKPOINT
+    resume = ckpt.is_file()
+    if resume:
+        saved = {k: v for k, v in checkpoint.read(ckpt)[1].items() if k != "step"}
+        if saved != meta:
+            diff = sorted(k for k in meta.keys() | saved.keys() if meta.get(k) != saved.get(k))
+            raise ValueError(
+                f"{ckpt} holds another run ({', '.join(diff)} differ); use another out"
+            )
+    every = max(int(how["steps"]) // 4, 1)
+    return stepper.Run(out, lambda step: meta | {"step": step}, every), resume
 
 
 def embed(

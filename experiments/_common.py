@@ -194,12 +194,13 @@ def reference_rows(cfg, splits, *, seed: int = 0) -> dict[str, dict]:
     return rows
 
 
-def baseline_row(name: str, cfg, splits, seed: int, args, *, log=print) -> dict:
-    """Train baseline `name` with `seed`, choose τ on val, score the test split; the row
+def baseline_row(name: str, cfg, splits, seed: int, args, *, out=None, log=print) -> dict:
+    """Train baseline `name` with `seed` (into the run folder `out`, where a finished
+    run of the same settings is reused), choose τ on val, score the test split; the row
     has P, R, F1, BIS, tau and the node accuracy of the test and (val_node_acc) the
     validation split."""
     t0 = time.perf_counter()
-    fitted = pipeline.fit(name, cfg, splits, seed=seed, **fit_options(args))
+    fitted = pipeline.fit(name, cfg, splits, seed=seed, out=out, **fit_options(args))
     s = pipeline.score(fitted, cfg, splits, seed=seed)
     row = s.row()  # with the node accuracy (no budget) ours and the references report
     val = splits["val"].pair

@@ -132,7 +132,8 @@ def run_part(scen, what, seed, cfg, splits, methods, args, work, tag) -> list[di
         run = work / "runs" / tag / f"{scen}-s{seed}"
         got = C.ours_rows(cfg, splits, run, seed, policies=pol, references=False)
         return [{**head, "method": m, **r} for m, r in got.items()]
-    return [{**head, "method": what, **C.baseline_row(what, cfg, splits, seed, args)}]
+    run = work / "runs" / tag / f"{scen}-{what}-s{seed}"  # resumable, reusable (Fig. 4)
+    return [{**head, "method": what, **C.baseline_row(what, cfg, splits, seed, args, out=run)}]
 
 
 COLUMNS = (*C.METRICS, "node_acc")  # per scenario; node accuracy needs no budget

@@ -171,6 +171,22 @@ def test_fit_trains_ours_and_a_baseline(setup, tmp_path):
         pipeline.fit("nope", CFG, splits, seed=0)
 
 
+def test_a_baseline_run_folder_is_reused_resumed_or_refused(setup, tmp_path):
+    splits, out = setup["splits"], tmp_path / "gcn"
+    first = pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=3, out=out)
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and (out / "checkpoint.npz").is_file()
+    again = pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=3, out=out)  # loaded, not trained
+    assert (out / "metrics.jsonl").read_text().splitlines() == lines
+    for a, b in zip(jax.tree.leaves(first.params), jax.tree.leaves(again.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the batch order depends on the step count and the seed: another run, refused
+    with pytest.raises(ValueError, match=r"holds another run \(steps differ\)"):
+        pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=5, out=out)
+    with pytest.raises(ValueError, match=r"\(seed differ\)"):
+        pipeline.fit("gcn_gm", CFG, splits, seed=2, steps=3, out=out)
+
+
 def test_fit_takes_baseline_options_and_chooses_bdgm_rejection_on_val(setup):
     splits, small = setup["splits"], {"width": 8, "kernel_size": 3, "mc_samples": 2}
     got = pipeline.fit("bdgm", CFG, splits, seed=1, steps=1, options=small)
