@@ -95,7 +95,17 @@ def test_figures_quick(tmp_path):
             str(tmp_path / "r"),
             timeout=3600,
         )
-    assert len(rows(tmp_path / "r" / "fig4_bandwidth-quick.csv")) == 2 * 4 * 3
+    assert len(rows(tmp_path / "r" / "fig4_bandwidth-quick.csv")) == 3 * 4 * 3  # + reference
+    # a finished run of ours and DGMC's run folder are reused: the same figure again
+    runs = tmp_path / "w" / "runs" / "fig4_bandwidth-quick"
+    out = run(
+        "fig4_bandwidth.py",
+        *("--quick", "--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
+        *("--ours-run", str(runs / "ours-s0"), "--dgmc-run", str(runs / "dgmc-s0")),
+        *("--tag", "again"),
+    )
+    assert "trained" in out
+    assert rows(tmp_path / "r" / "again.csv") == rows(tmp_path / "r" / "fig4_bandwidth-quick.csv")
     assert [r["window"] for r in rows(tmp_path / "r" / "fig5_temporal-quick.csv")] == ["1", "3"]
     mean = rows(tmp_path / "r" / "fig5_temporal-quick-mean.csv")
     assert [(r["window"], r["seeds"]) for r in mean] == [("1", "1"), ("3", "1")]
