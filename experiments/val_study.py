@@ -57,9 +57,10 @@ def baseline_options(name: str, settings: list[str]) -> dict:
     return out
 
 
-def baseline_row(name: str, cfg, splits, seed: int, options: dict) -> dict:
-    """A baseline trained on the train split with `options`, scored on validation."""
-    fitted = pipeline.fit(name, cfg, splits, seed=seed, options=options)
+def baseline_row(name: str, cfg, splits, seed: int, options: dict, out) -> dict:
+    """A baseline trained on the train split with `options` (run folder `out`, reused
+    when finished), scored on validation."""
+    fitted = pipeline.fit(name, cfg, splits, seed=seed, options=options, out=out)
     got = pipeline.score(fitted, cfg, splits, split="val", seed=seed)
     row = {k: got.row()[k] for k in ("precision", "recall", "f1", "bis", "tau")}
     row["node_acc"] = got.diagnostics["node_acc"]
@@ -90,7 +91,8 @@ def main(argv=None) -> int:
                 options = baseline_options(args.method, extra)
                 splits = pipeline.splits(base, args.data, ("train", "val"), log=print)
                 row = {"variant": name, "overrides": " ".join(extra), "seed": seed}
-                row |= baseline_row(args.method, base, splits, seed, options)
+                run = work / "runs" / "val_study" / f"{args.scenario}-{args.method}-{name}-s{seed}"
+                row |= baseline_row(args.method, base, splits, seed, options, run)
                 rows.append(row | {"seconds": round(time.perf_counter() - t0, 1)})
                 print(json.dumps(rows[-1]), flush=True)
                 continue
