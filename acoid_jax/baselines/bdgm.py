@@ -35,7 +35,8 @@ class Config:
     width: int = 64  # SplineCNN channels
     layers: int = 2  # SplineConv layers
     kernel_size: int = 5  # B-spline knots per pseudo-coordinate dim
-    pseudo: str = "cartesian"  # cartesian | polar | distance
+    # cartesian | polar | distance: distance chosen on validation (issue 17; docs/baselines.md)
+    pseudo: str = "distance"
     radius: float = 60.0  # metres
     cat: bool = True  # concatenate [x, h_1, ..., h_L] before the final linear
     dropout: float = 0.2  # MC dropout at every hidden layer and before the final linear

@@ -38,7 +38,11 @@ from acoid_jax.graph import Pair
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    psi1: gcn_gm.Config = dataclasses.field(default_factory=gcn_gm.Config)
+    # ψ1 as the reference builds it (cartesian pseudo-coordinates, dropout 0.5), pinned:
+    # GCN-GM's own defaults were chosen on validation for GCN-GM alone (issue 17)
+    psi1: gcn_gm.Config = dataclasses.field(
+        default_factory=lambda: gcn_gm.Config(pseudo="cartesian", dropout=0.5)
+    )
     rnd_dim: int = 16  # random indicator channels r = ψ2 width (reference: 32-128; CPU cost)
     psi2_layers: int = 2  # SplineConv layers of ψ2 (DGMC: 2, cat=True, no dropout)
     train_steps: int = 10  # consensus iterations L in training (DGMC: 10)

@@ -30,7 +30,9 @@ class Config:
     pseudo: str = "cartesian"  # cartesian | polar | distance (see common.geometry)
     radius: float = 60.0  # metres; neighbours beyond it are no edge
     cat: bool = True  # concatenate [x, h_1, ..., h_L] before the final linear
-    dropout: float = 0.5  # before the final linear, training only (DGMC: 0.5)
+    # before the final linear, training only: 0 chosen on validation at Table I's budget
+    # (DGMC's 0.5 cost 4-7 points of node accuracy; docs/baselines.md, issue 17)
+    dropout: float = 0.0
     both_directions: bool = True  # train on col->ego and ego->col of every pair
     init: str = "glorot"  # or "pyg": PyG / torch draws (DGMC's ψ1 follows DGMC's own init)
 
