@@ -4,6 +4,13 @@ training step, beside the learning-free references (raw appearance, its temporal
     python experiments/learning_curve.py --scenarios normal-1 --steps 2000 --eval-every 100
     python experiments/learning_curve.py --data data/cache/normal-1-<hash> --tag n1-scale
     python experiments/learning_curve.py --quick
+    python experiments/learning_curve.py --data data/cache/normal-3-<hash> --method gcn_gm \
+        --steps 1600 --batch 32 --eval-every 200 --tag normal-3-gcn_gm
+
+`--method` a baseline (gcn_gm, dgmc, bdgm): its validation node accuracy
+(`protocol.node_accuracy`, every collaborator node received) along its own training at
+the baselines' steps and lr (`--baseline-steps`, `--baseline-lr`, default ours'),
+beside the same references; it has no retrieval AUC.
 
 Every point is measured on the validation run only. Writes
 experiments/results/learning_curve-<tag>.{csv,png} (one row per evaluation and per
@@ -18,8 +25,9 @@ from pathlib import Path
 
 import _common as C
 
-from acoid_jax import cli, diagnostics, pipeline, training
+from acoid_jax import baselines, cli, diagnostics, pipeline, training
 from acoid_jax import config as config_lib
+from acoid_jax.baselines import protocol
 
 PLATEAU = 0.005  # node accuracy within which later evaluations count as no better
 
@@ -32,6 +40,7 @@ def parse(argv):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--loss", default=None, help="train.loss (default: the config's)")
     p.add_argument("--tag", default=None)
+    p.add_argument("--method", default="ours", choices=("ours", *pipeline.BASELINE_NAMES))
     return C.parse(p, argv)
 
 
@@ -45,10 +54,25 @@ def plateau_step(rows: list[dict]) -> int:
     return rows[-1]["step"]
 
 
-def curve(cfg, splits, out: Path) -> tuple[list[dict], dict]:
+def baseline_history(name: str, cfg, splits, args) -> list[dict]:
+    """A baseline's training rows, validation node accuracy every --eval-every steps."""
+    module = baselines.BASELINES[name]
+    bcfg, val = module.Config(), splits["val"].pair
+    res = baselines.fit(
+        module, bcfg, splits["train"], **C.fit_options(args), batch=cfg.train.batch,
+        seed=args.seed, eval_every=args.eval_every,
+        evaluate=lambda p: {"node_acc": protocol.node_accuracy(module, p, bcfg, val)},
+    )  # fmt: skip
+    return res.history
+
+
+def curve(cfg, splits, out: Path, args=None) -> tuple[list[dict], dict]:
     """(evaluation rows, {reference title: diagnostics}) of one training run."""
-    res = training.train(cfg, splits["train"], splits["val"], out, quiet=True)
-    rows = [r for r in res.history if "val_node_acc" in r]
+    if args is not None and args.method != "ours":
+        history = baseline_history(args.method, cfg, splits, args)
+    else:
+        history = training.train(cfg, splits["train"], splits["val"], out, quiet=True).history
+    rows = [r for r in history if "val_node_acc" in r]
     refs = {
         diagnostics.REFERENCE_TITLES[k]: diagnostics.diagnose(
             diagnostics.reference_embeddings(splits["val"], k, cfg.data.features)
@@ -75,10 +99,11 @@ def main(argv=None) -> int:
         else:
             splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
         tag = args.tag or (Path(folder).name if folder else scen) + ("-quick" if args.quick else "")
-        rows, refs = curve(cfg, splits, work / "runs" / f"curve-{tag}")
+        rows, refs = curve(cfg, splits, work / "runs" / f"curve-{tag}", args)
         table = [
-            {"step": r["step"], "what": "model", "node_acc": r["val_node_acc"],
-             "retrieval_auc": r["val_retrieval_auc"], "loss": r["loss"]}
+            {"step": r["step"], "what": args.method if args.method != "ours" else "model",
+             "node_acc": r["val_node_acc"], "retrieval_auc": r.get("val_retrieval_auc", ""),
+             "loss": r["loss"]}
             for r in rows
         ] + [{"step": "", "what": name, **v, "loss": ""} for name, v in refs.items()]  # fmt: skip
         C.write_csv(out / f"learning_curve-{tag}.csv", table)

@@ -161,6 +161,21 @@ def test_val_study_smoke(tmp_path):
         run("val_study.py", "--quick", "--method", "gcn_gm", "bad=nope=1")
 
 
+def test_learning_curve_of_a_baseline(tmp_path):
+    """A baseline's validation node accuracy every --eval-every steps, beside the
+    learning-free references."""
+    run(
+        "learning_curve.py",
+        *("--quick", "--scenarios", "normal-1", "--seconds", "6", "--method", "gcn_gm"),
+        *("--baseline-steps", "4", "--eval-every", "2", "--tag", "lc"),
+        *("--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
+    )
+    got = rows(tmp_path / "r" / "learning_curve-lc.csv")
+    assert [(r["step"], r["what"]) for r in got[:2]] == [("2", "gcn_gm"), ("4", "gcn_gm")]
+    assert all(0.0 <= float(r["node_acc"]) <= 1.0 for r in got)
+    assert len(got) == 2 + 2  # two evaluations, two references
+
+
 POSE_ARGS = ("--scenarios", "normal-1", "--seeds", "0", "--seconds", "6", "--steps", "3")
 
 
