@@ -18,7 +18,10 @@ import numpy as np
 from acoid_jax import data as data_lib
 from acoid_jax import model, tracing
 from acoid_jax.batching import padded_chunks
+from acoid_jax.chunking import chunked_vmap
 from acoid_jax.sharing import Embeddings, PairEmbeddings
+
+CHUNK = 64  # graphs per vmapped chunk inside one program (benchmarks/embed_throughput.py)
 
 
 @functools.lru_cache(maxsize=8)
@@ -33,8 +36,9 @@ def _embed_program(model_cfg):
 
     def run(params, ego, col):
         tracing.count(("embed", model_cfg))
-        f = jax.vmap(side, in_axes=(None, 0))
-        return PairEmbeddings(ego=f(params, ego), col=f(params, col))
+        # past CHUNK graphs a plain vmap runs from memory, not cache (issue 13)
+        f = chunked_vmap(lambda g: side(params, g), CHUNK)
+        return PairEmbeddings(ego=f(ego), col=f(col))
 
     return jax.jit(run)
 

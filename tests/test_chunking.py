@@ -35,3 +35,19 @@ def test_model_embed_in_chunks_equals_the_batched_embed():
     got = jax.jit(chunked_vmap(one, 2))(d.ego)
     for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-6, atol=1e-6)
+
+
+def test_embed_split_in_big_batches_equals_small_ones():
+    """embed_split(batch=256) runs chunks of CHUNK graphs inside one program: the same
+    embeddings as host-side chunks of 64."""
+    from acoid_jax import embedding
+
+    # a config of its own: embed_traces counts per config, other tests count theirs
+    cfg = ModelConfig(in_proj=16, width=8, heads=2, layers=1)
+    d = synthetic_pairs(150, window=3, slots=6, feat_dim=8, seed=1)
+    params = model.init(jax.random.key(0), cfg, 8)
+    small = embedding.embed_split(params, cfg, d, batch=64)
+    big = embedding.embed_split(params, cfg, d, batch=256)
+    assert big.ego.m.shape == small.ego.m.shape == (150, 6, 8)
+    for a, b in zip(jax.tree.leaves(small), jax.tree.leaves(big), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
