@@ -5,7 +5,8 @@
   what that model was trained with;
 * `load_splits(folder, names)` -> the named splits of a dataset folder;
 * `load_eval_splits(data, names, meta)` -> the same, checked against a checkpoint
-  (feature size, no empty split).
+  (feature size, no empty split) and cut to the windows it was trained on (a dataset
+  built with longer windows gives their last frames, `last_frames`).
 
 Used by `python -m acoid_jax.evaluate` and `python -m acoid_jax.sweep`, and by the
 experiments; every problem is one line for the user (CheckpointError, DataError or
@@ -26,7 +27,7 @@ import numpy as np
 from acoid_jax import checkpoint as ckpt_lib
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
-from acoid_jax import migrate, model
+from acoid_jax import graph, migrate, model
 from acoid_jax.cli import UserError
 
 CHECKPOINT_NAME = "checkpoint.npz"  # inside a training run folder
@@ -71,6 +72,18 @@ def load_splits(folder, names: Sequence[str]) -> tuple[dict[str, data_lib.PairDa
     return out, manifest
 
 
+def window_of(splits: Mapping[str, data_lib.PairData]) -> int:
+    """T, the frames per window of loaded splits (0 when there are none)."""
+    return next((int(d.ego.mask.shape[1]) for d in splits.values()), 0)
+
+
+def last_frames(splits: Mapping[str, data_lib.PairData], t: int) -> dict[str, data_lib.PairData]:
+    """Every split cut to its windows' last `t` frames (`graph.last_frames`: bitwise the
+    graphs a dataset built at window t holds)."""
+    cut = graph.last_frames
+    return {k: d._replace(ego=cut(d.ego, t), collab=cut(d.collab, t)) for k, d in splits.items()}
+
+
 def load_eval_splits(
     data, names: Sequence[str], meta: Mapping, checkpoint: str = "the checkpoint"
 ) -> tuple[dict[str, data_lib.PairData], dict]:
@@ -90,4 +103,19 @@ def load_eval_splits(
             raise UserError(f"dataset {data}: the {name!r} split has no pairs")
     if meta.get("manifest_hash") and meta["manifest_hash"] != data_lib.manifest_hash(manifest):
         print("note: this dataset is not the one the checkpoint was trained on", file=sys.stderr)
+    trained, have = _trained_window(meta), window_of(splits)
+    if trained and have > trained:  # scored on the windows the model was trained on
+        print(f"note: dataset {data} holds windows of {have} frames; using the last "
+              f"{trained}, the model's data.window", file=sys.stderr)  # fmt: skip
+        splits = last_frames(splits, trained)
+    elif trained and have < trained:
+        print(f"note: the model was trained on windows of {trained} frames, dataset {data} "
+              f"holds {have}", file=sys.stderr)  # fmt: skip
     return splits, manifest
+
+
+def _trained_window(meta: Mapping) -> int:
+    try:
+        return int(migrate.config(meta["config"]).data.window)
+    except (KeyError, TypeError, ValueError):
+        return 0

@@ -39,7 +39,6 @@ from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
 from acoid_jax.embedding import embed_split
-from acoid_jax.graph import last_frames
 from acoid_jax.metrics import DIRECTIONS, Metrics
 from acoid_jax.sharing import PairEmbeddings
 
@@ -73,7 +72,7 @@ def splits(
     got = eval_inputs.load_splits(data, names)[0]
     if cfg is None or not got:
         return got
-    want, have = cfg.data.window, next(iter(got.values())).ego.mask.shape[1]
+    want, have = cfg.data.window, eval_inputs.window_of(got)
     if want > have:
         raise data_lib.DataError(
             f"dataset {data} holds windows of {have} frames; data.window = {want} needs a "
@@ -81,10 +80,7 @@ def splits(
         )
     if want < have:
         log(f"dataset {data}: windows of {have} frames, using the last {want} (data.window)")
-        got = {
-            k: d._replace(ego=last_frames(d.ego, want), collab=last_frames(d.collab, want))
-            for k, d in got.items()
-        }
+        got = eval_inputs.last_frames(got, want)
     return got
 
 
@@ -181,10 +177,14 @@ def fit(
     run, resume = (None, False) if out is None else _baseline_run(out, name, bcfg, data, how)
     fitted = baselines.fit(module, bcfg, data["train"], **how, run=run, resume=resume)
     if hasattr(module, "reject") and "reject_threshold" not in options and "val" in data:
+        # the draws choose_tau makes when scored with the same seed (every caller does);
+        # with eval.tau set, the threshold is chosen for that τ
         point, val = operating_point(cfg), data["val"].pair
+        taus = None if cfg.eval.tau is None else [float(cfg.eval.tau)]
         u, _, _ = protocol.choose_reject(
-            module, fitted.params, bcfg, val, point, seed=seed + 1, k_max=cfg.sharing.k_max
-        )
+            module, fitted.params, bcfg, val, point, taus=taus, seed=seed + 1,
+            k_max=cfg.sharing.k_max,
+        )  # fmt: skip
         bcfg = dataclasses.replace(bcfg, reject_threshold=u)
     return Baseline(name, module, bcfg, fitted.params)
 
@@ -192,21 +192,30 @@ def fit(
 def _baseline_run(out, name: str, bcfg, data, how: dict) -> tuple[stepper.Run, bool]:
     """(the run folder `out` of a baseline's training, whether to resume it): a folder
     holding a checkpoint of the same baseline, settings, training data and seed resumes
-    (a finished one is loaded, nothing trained); of another run, it is an error."""
+    (a finished one is loaded, nothing trained); of another run, it is an error. The
+    training data is identified by its pairs' runs and steps and a strided sample of their
+    current frames' features and ids (a rebuilt dataset with other sensor settings
+    differs); a change of the baseline's code is not seen: use another folder."""
     train = data["train"]
     digest = hashlib.sha256(np.asarray(train.run).tobytes() + np.asarray(train.step).tobytes())
+    sample, every = hashlib.sha256(), max(train.size // 256, 1)
+    for g in (train.ego, train.collab):
+        sample.update(np.ascontiguousarray(g.feat[::every, -1]).tobytes())
+        sample.update(np.ascontiguousarray(g.obj[::every, -1]).tobytes())
     meta = {
         "baseline": name,
         "config": json.loads(json.dumps(dataclasses.asdict(bcfg))),
         **how,
         "train_pairs": train.size,
         "train_digest": digest.hexdigest()[:16],
+        "train_sample": sample.hexdigest()[:16],
         "feat_dim": int(train.ego.feat.shape[-1]),
     }
     out, ckpt = Path(out), Path(out) / stepper.CHECKPOINT
     resume = ckpt.is_file()
     if resume:
         saved = {k: v for k, v in checkpoint.read(ckpt)[1].items() if k != "step"}
+        saved.setdefault("train_sample", meta["train_sample"])  # folders of 2026-12-15 08:00
         if saved != meta:
             diff = sorted(k for k in meta.keys() | saved.keys() if meta.get(k) != saved.get(k))
             raise ValueError(

@@ -71,7 +71,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from acoid_jax import baselines, optim  # noqa: E402
-from acoid_jax.baselines import common, dgmc, gcn_gm  # noqa: E402
+from acoid_jax.baselines import common, dgmc  # noqa: E402
 from acoid_jax.data import load_split  # noqa: E402
 from acoid_jax.graph import Pair, STGraph  # noqa: E402
 from benchmarks.torch_spline import spline_basis, spline_weighting  # noqa: E402
@@ -581,7 +581,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     args.steps = sorted(args.steps)
 
-    psi1 = gcn_gm.Config(width=args.width)
+    psi1 = dataclasses.replace(dgmc.Config().psi1, width=args.width)  # the reference's ψ1
     cfg = dgmc.Config(psi1=psi1, rnd_dim=args.rnd_dim, train_steps=args.train_steps)
     if args.nll_eps is not None:
         cfg = dataclasses.replace(cfg, nll_eps=args.nll_eps)

@@ -59,6 +59,10 @@ def main(argv=None) -> int:
         params, saved, meta = eval_inputs.load_checkpoint(args.ours_run)
         if saved.model != cfg.model:
             raise SystemExit(f"{args.ours_run} was trained with another model config")
+        if meta.get("step") != saved.train.steps:
+            raise SystemExit(
+                f"{args.ours_run} stopped at step {meta.get('step')} of {saved.train.steps}"
+            )
         print(f"ours: {args.ours_run}, trained {meta.get('step')} steps")
         ours = pipeline.Ours(params, saved.model)
     else:

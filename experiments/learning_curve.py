@@ -5,12 +5,12 @@ training step, beside the learning-free references (raw appearance, its temporal
     python experiments/learning_curve.py --data data/cache/normal-1-<hash> --tag n1-scale
     python experiments/learning_curve.py --quick
     python experiments/learning_curve.py --data data/cache/normal-3-<hash> --method gcn_gm \
-        --steps 1600 --batch 32 --eval-every 200 --tag normal-3-gcn_gm
+        --baseline-steps 1600 --batch 32 --eval-every 200 --tag normal-3-gcn_gm
 
 `--method` a baseline (gcn_gm, dgmc, bdgm): its validation node accuracy
 (`protocol.node_accuracy`, every collaborator node received) along its own training at
-the baselines' steps and lr (`--baseline-steps`, `--baseline-lr`, default ours'),
-beside the same references; it has no retrieval AUC.
+the baselines' steps and lr (`--baseline-steps`, `--baseline-lr`; default the preset's,
+as in every experiment), beside the same references; it has no retrieval AUC.
 
 Every point is measured on the validation run only. Writes
 experiments/results/learning_curve-<tag>.{csv,png} (one row per evaluation and per

@@ -29,6 +29,7 @@ some scenarios instead of simulating them.
 from __future__ import annotations
 
 import csv
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -133,6 +134,8 @@ def run_part(scen, what, seed, cfg, splits, methods, args, work, tag) -> list[di
         got = C.ours_rows(cfg, splits, run, seed, policies=pol, references=False)
         return [{**head, "method": m, **r} for m, r in got.items()]
     run = work / "runs" / tag / f"{scen}-{what}-s{seed}"  # resumable, reusable (Fig. 4)
+    if args.fresh and run.exists():
+        shutil.rmtree(run)  # --fresh retrains, as it retrains ours
     return [{**head, "method": what, **C.baseline_row(what, cfg, splits, seed, args, out=run)}]
 
 

@@ -53,8 +53,19 @@ def baseline_options(name: str, settings: list[str]) -> dict:
         if field not in defaults or not value or isinstance(defaults[field], dict):
             raise SystemExit(f"{name}: expected FIELD=VALUE of {sorted(defaults)}, got {item!r}")
         kind = type(defaults[field])
-        out[field] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+        try:
+            out[field] = _bool(value) if kind is bool else kind(value)
+        except ValueError as err:
+            raise SystemExit(f"{name}: {field}={value!r}: {err}") from None
     return out
+
+
+def _bool(value: str) -> bool:
+    if value.lower() in ("1", "true", "yes"):
+        return True
+    if value.lower() in ("0", "false", "no"):
+        return False
+    raise ValueError("expected true or false")
 
 
 def baseline_row(name: str, cfg, splits, seed: int, options: dict, out) -> dict:
@@ -124,7 +135,7 @@ def main(argv=None) -> int:
             rows.append(row | {k: got[k] for k in C.DIAGNOSTICS})
             print(json.dumps(rows[-1]), flush=True)
     path = out / f"val_study-{args.tag or args.scenario}.csv"
-    C.write_csv(path, rows)
+    C.write_csv(path, rows, list(dict.fromkeys(k for r in rows for k in r)))  # refs: own keys
     print(f"wrote {path}")
     return 0
 

@@ -11,7 +11,16 @@ import jax
 import numpy as np
 import pytest
 
-from acoid_jax import coid_eval, config, data, diagnostics, eval_report, model, pipeline
+from acoid_jax import (
+    coid_eval,
+    config,
+    data,
+    diagnostics,
+    eval_inputs,
+    eval_report,
+    model,
+    pipeline,
+)
 from acoid_jax.baselines import gcn_gm, protocol
 from acoid_jax.embedding import embed_split
 
@@ -185,6 +194,11 @@ def test_a_baseline_run_folder_is_reused_resumed_or_refused(setup, tmp_path):
         pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=5, out=out)
     with pytest.raises(ValueError, match=r"\(seed differ\)"):
         pipeline.fit("gcn_gm", CFG, splits, seed=2, steps=3, out=out)
+    other = splits["train"]._replace(
+        ego=splits["train"].ego._replace(feat=splits["train"].ego.feat + 1)
+    )
+    with pytest.raises(ValueError, match=r"\(train_sample differ\)"):  # same runs and steps
+        pipeline.fit("gcn_gm", CFG, splits | {"train": other}, seed=1, steps=3, out=out)
 
 
 def test_fit_takes_baseline_options_and_chooses_bdgm_rejection_on_val(setup):
@@ -225,3 +239,19 @@ def test_splits_take_the_last_frames_of_a_longer_window(setup, tmp_path):
     long = config.apply_overrides(CFG, ["--data.window", str(have + 1)])
     with pytest.raises(data.DataError, match=f"windows of {have} frames"):
         pipeline.splits(long, tmp_path / "ds", ["val"])
+
+
+def test_eval_splits_are_cut_to_the_window_the_model_was_trained_on(setup, tmp_path, capsys):
+    data.write_dataset(tmp_path / "ds", setup["splits"], DATA, "synthetic")  # windows of 3
+    meta = {
+        "feat_dim": 8,
+        "config": config.to_dict(config.apply_overrides(CFG, ["--data.window", "2"])),
+    }
+    got, _ = eval_inputs.load_eval_splits(tmp_path / "ds", ["val"], meta)
+    assert got["val"].ego.mask.shape[1] == 2 and "using the last 2" in capsys.readouterr().err
+    np.testing.assert_array_equal(got["val"].collab.obj, setup["splits"]["val"].collab.obj[:, 1:])
+    meta["config"] = config.to_dict(config.apply_overrides(CFG, ["--data.window", "4"]))
+    got, _ = eval_inputs.load_eval_splits(tmp_path / "ds", ["val"], meta)
+    assert (
+        got["val"].ego.mask.shape[1] == 3 and "trained on windows of 4" in capsys.readouterr().err
+    )

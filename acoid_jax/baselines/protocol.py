@@ -230,6 +230,7 @@ def choose_reject(
     budgets,
     *,
     grid=REJECT_GRID,
+    taus=None,
     seed: int = 1,
     k_max: int = 32,
     batch: int = 64,
@@ -237,7 +238,8 @@ def choose_reject(
     """(rejection threshold, τ, F1): the pair of thresholds of a rejecting module (BDGM)
     with the best F1 on validation pairs, searched jointly over `grid` × τ from one
     pass of candidates (the same draws `choose_tau` makes); ties keep the earlier (by
-    default: the larger, less rejecting) threshold."""
+    default: the larger, less rejecting) threshold. `taus`: the τ grid (e.g. one fixed
+    τ), default `matching.choose_threshold`'s."""
     keep_all = dataclasses.replace(cfg, reject_threshold=1.0)
     prob, correct, unc, n_gt = _gather_candidates(
         module, params, keep_all, pairs, budgets, seed, k_max, batch
@@ -245,7 +247,7 @@ def choose_reject(
     best = None
     for u in grid:
         kept = unc <= u
-        ch = choose_threshold(jnp.where(kept, prob, 0.0), correct & kept, n_gt)
+        ch = choose_threshold(jnp.where(kept, prob, 0.0), correct & kept, n_gt, taus)
         if best is None or float(ch.f1) > best[2]:
             best = (float(u), float(ch.tau), float(ch.f1))
     return best
