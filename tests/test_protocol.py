@@ -211,3 +211,12 @@ def test_choose_reject_searches_rejection_and_tau_jointly(pairs):
     assert len(set(f1s)) > 1  # rejection changed what is predicted
     u, _, f1 = protocol.choose_reject(bdgm, params, cfg, pairs, budgets, grid=(1.0, 0.9, 0.8), **kw)
     assert f1 == max(f1s) and u == (1.0, 0.9, 0.8)[f1s.index(max(f1s))]
+
+
+def test_node_accuracy_of_a_rejecting_module_is_taken_before_rejection(pairs):
+    """BDGM's rejection is a threshold like τ: node accuracy does not see it."""
+    cfg = bdgm.Config(width=8, kernel_size=3, dropout=0.2, mc_samples=3)
+    params = jax.jit(bdgm.init, static_argnums=(1, 2))(jax.random.key(2), cfg, 4)
+    keep = protocol.node_accuracy(bdgm, params, cfg, pairs, batch=6)
+    strict = dataclasses.replace(cfg, reject_threshold=0.0)  # rejects every query
+    assert protocol.node_accuracy(bdgm, params, strict, pairs, batch=6) == keep > 0

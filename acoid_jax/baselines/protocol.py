@@ -110,9 +110,14 @@ def node_hits(module, params, cfg, pair: Pair, key: jax.Array) -> tuple[jax.Arra
     """(hits, count) of the node accuracy, the diagnostic ours reports
     (`losses.node_match_accuracy`): every valid collaborator node received, each
     covisible one is a hit when the argmax of its column of `module.probs` over the ego
-    nodes is its true match. No budget, no τ."""
+    nodes is its true match. No budget, no τ, and no rejection: a module that rejects
+    uncertain queries (BDGM) is scored on its prediction before it rejects, since the
+    rejection is a second threshold like τ."""
     received = pair.collab.mask[-1]
-    y = module.probs(params, pair, received, cfg, key=key)  # [O_ego, O_col]
+    if hasattr(module, "predict"):
+        y, _ = module.predict(params, pair, received, cfg, key=key)
+    else:
+        y = module.probs(params, pair, received, cfg, key=key)  # [O_ego, O_col]
     corr = correspondence(pair) & pair.ego.mask[-1][:, None] & received[None, :]
     best = jnp.argmax(jnp.where(pair.ego.mask[-1][:, None], y, -1.0), axis=0)
     hit = jnp.take_along_axis(corr, best[None], axis=0)[0]
