@@ -17,8 +17,9 @@ row of ours and the references carries the budget-free node accuracy.
 
 The table is built from parts (one trained model of one scenario and seed, or one
 scenario's references or floor), each written to experiments/results/<tag>.parts/ when
-it finishes; a rerun skips the finished parts (`--fresh` redoes them), so the table can
-be made in pieces (a scenario or a seed at a time, other sessions, other processes),
+it finishes; a rerun skips the finished parts (`--fresh` redoes them; `--rescore`
+scores the baseline parts again from their finished runs), so the table can be made in
+pieces (a scenario or a seed at a time, other sessions, other processes),
 and every run, or `--merge` alone, merges all finished parts into
 experiments/results/<tag>.{csv,md} (default tag table1, table1-quick): mean ± std over
 the seeds, and Welch's t-test of ours against ours_ne and every baseline. `--data`
@@ -57,6 +58,11 @@ def parse(argv):
         "--merge", action="store_true", help="only merge the finished parts into the table"
     )
     p.add_argument("--fresh", action="store_true", help="redo parts already finished")
+    p.add_argument(
+        "--rescore",
+        action="store_true",
+        help="score the baseline parts asked for again, loading their finished runs",
+    )
     return C.parse(p, argv)
 
 
@@ -234,6 +240,9 @@ def main(argv=None) -> int:
     folder, t0 = out / f"{tag}.parts", time.perf_counter()
     todo = plan(scenarios, methods, seeds)
     done = {} if args.fresh else read_parts(folder)
+    if args.rescore:  # the baseline parts of this plan are redone; their runs are reused
+        again = {part_name(*t) for t in todo if t[1] in pipeline.BASELINE_NAMES}
+        done = {k: v for k, v in done.items() if k not in again}
     if args.merge:
         todo = []
     cfg = C.scenario_config(scenarios[0], args, logs=work / "logs", cache=work / "cache")
