@@ -88,14 +88,14 @@ def plot_learning_curve(history: Sequence[dict], path, references: dict | None =
     drawn as horizontal lines (the learning-free levels the model must clear).
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6))
+    panels = [("node_acc", "validation node accuracy")]
+    if any("val_retrieval_auc" in r for r in history):  # a baseline has no retrieval
+        panels.append(("retrieval_auc", "validation retrieval AUC"))
+    fig, axes = plt.subplots(1, 1 + len(panels), figsize=(4.0 * (1 + len(panels)), 3.6))
     steps = [r["step"] for r in history]
     axes[0].plot(steps, [r["loss"] for r in history], lw=0.8)
     axes[0].set(title="training loss", xlabel="step")
-    for ax, key, title in (
-        (axes[1], "node_acc", "validation node accuracy"),
-        (axes[2], "retrieval_auc", "validation retrieval AUC"),
-    ):
+    for ax, (key, title) in zip(axes[1:], panels, strict=True):
         rows = [r for r in history if f"val_{key}" in r]
         ax.plot([r["step"] for r in rows], [r[f"val_{key}"] for r in rows], "o-", label="model")
         for i, (name, ref) in enumerate((references or {}).items()):
