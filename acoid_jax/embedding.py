@@ -3,8 +3,11 @@
 What every evaluation needs first (`evaluate`, `python -m acoid_jax.sweep`, the Foxglove
 scene, `train.py`'s end-of-training report): the model's node embeddings m, graph
 embedding z, mask and object ids of the current frame t = T-1 of both sides of every
-pair, as `sharing.PairEmbeddings`. One `jit(vmap(embed))` per model config over chunks of
-one fixed size (the last one padded), so a split of any length compiles once.
+pair, as `sharing.PairEmbeddings`. One jitted program per model config over host chunks
+of one fixed size (the last one padded), so a split of any length compiles once; inside
+it the graphs are vmapped CHUNK at a time (`chunking.chunked_vmap`), which keeps the
+attention's working set in cache (1.3-1.7x the graphs/s of one vmap over 64 or 256
+graphs on the Intel Xeon; benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from acoid_jax.batching import padded_chunks
 from acoid_jax.chunking import chunked_vmap
 from acoid_jax.sharing import Embeddings, PairEmbeddings
 
-CHUNK = 64  # graphs per vmapped chunk inside one program (benchmarks/embed_throughput.py)
+CHUNK = 16  # graphs per vmapped chunk inside one program (benchmarks/README.md: fastest of 4-64)
 
 
 @functools.lru_cache(maxsize=8)

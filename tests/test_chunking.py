@@ -39,7 +39,7 @@ def test_model_embed_in_chunks_equals_the_batched_embed():
 
 def test_embed_split_in_big_batches_equals_small_ones():
     """embed_split(batch=256) runs chunks of CHUNK graphs inside one program: the same
-    embeddings as host-side chunks of 64."""
+    embeddings as host-side chunks of 64 (a different program)."""
     from acoid_jax import embedding
 
     # a config of its own: embed_traces counts per config, other tests count theirs
