@@ -108,10 +108,7 @@ def load_eval_splits(
         print(f"note: dataset {data} holds windows of {have} frames; using the last "
               f"{trained}, the model's data.window", file=sys.stderr)  # fmt: skip
         splits = last_frames(splits, trained)
-    elif trained and have < trained:
-        print(f"note: the model was trained on windows of {trained} frames, dataset {data} "
-              f"holds {have}", file=sys.stderr)  # fmt: skip
-    return splits, manifest
+    return splits, manifest  # shorter windows than trained: the model reads any T
 
 
 def _trained_window(meta: Mapping) -> int:
