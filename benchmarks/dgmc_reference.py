@@ -509,14 +509,13 @@ def shared(args, cfg, train, splits) -> None:
     for seed in range(args.seed, args.seed + args.streams):
         rows += train_shared(args, cfg, train, evals, DGMC, SplineCNN, seed)
     cols = [f"{s}_L{l}" for s in args.splits for l in args.test_steps]
-    print("\n| side | stream | step | loss (last 50) | " + " | ".join(cols) + " |")
-    print("|---|---|---|---|" + "---|" * len(cols))
-    for r in rows:
-        print(
-            f"| {r['side']} | {r['seed']} | {r['step']} | {r['loss']:+.3f} | "
-            + " | ".join(f"{r[c]:+.4f}" if r["side"] == "diff" else f"{r[c]:.4f}" for c in cols)
-            + " |"
-        )
+    print_table(
+        rows,
+        [("side", "side", "{}"), ("stream", "seed", "{}"), ("step", "step", "{}"),
+         ("loss (last 50)", "loss", "{:+.3f}")],
+        cols,
+        lambda r: "{:+.4f}" if r["side"] == "diff" else "{:.4f}",
+    )  # fmt: skip
     summary = []
     for step in args.steps:
         d = [r for r in rows if r["side"] == "diff" and r["step"] == step]
@@ -532,6 +531,16 @@ def shared(args, cfg, train, splits) -> None:
     if args.out:
         out = {"args": vars(args), "rows": rows, "summary": summary}
         Path(args.out).write_text(json.dumps(out, indent=1))
+
+
+def print_table(rows: list[dict], head, cols: list[str], fmt) -> None:
+    """rows as a Markdown table: `head` columns (title, key, format), then one column per
+    name in `cols`, formatted by `fmt(row)`."""
+    print("\n| " + " | ".join([t for t, _, _ in head] + cols) + " |")
+    print("|" + "---|" * (len(head) + len(cols)))
+    for r in rows:
+        cells = [f.format(r[k]) for _, k, f in head] + [fmt(r).format(r[c]) for c in cols]
+        print("| " + " | ".join(cells) + " |")
 
 
 def main(argv=None) -> None:
@@ -618,14 +627,8 @@ def main(argv=None) -> None:
             evals[s] = (pairs, jnp.asarray(node_truth(d)[0]))
         rows += train_ours(args, cfg, train, evals)
     cols = [f"{s}_L{l}" for s in args.splits for l in args.test_steps]
-    print("\n| side | step | loss (last 50) | " + " | ".join(cols) + " |")
-    print("|---|---|---|" + "---|" * len(cols))
-    for r in rows:
-        print(
-            f"| {r['side']} | {r['step']} | {r['loss']:.3f} | "
-            + " | ".join(f"{r[c]:.3f}" for c in cols)
-            + " |"
-        )
+    head = [("side", "side", "{}"), ("step", "step", "{}"), ("loss (last 50)", "loss", "{:.3f}")]
+    print_table(rows, head, cols, lambda r: "{:.3f}")
     if args.out:
         Path(args.out).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1))
 
