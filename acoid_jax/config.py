@@ -87,6 +87,11 @@ class TrainConfig:
     # 64 pairs 32.8-34.2 whole, 37.1-37.6 in chunks of 32. 0 = the whole batch at once;
     # used only when it divides train.batch (the default batch 32 is one chunk).
     microbatch: int = 32
+    # Slot capacities of the training batches (acoid_jax.buckets): "off" = every batch
+    # at data.slots; "auto" = 16, 24 and data.slots; or a list like "20,24,28". Batches are
+    # then grouped by the slots their pairs use, each capacity compiled once. Same
+    # per-batch arithmetic as the full grid (tested), other batch composition.
+    buckets: str = "off"
     # "paper": Eqs. 14-15; "sun": Sun et al.'s circle loss; "contrastive": softmax
     # cross-entropy of the matches + logistic covisibility; "paper_covis": Eq. 14's
     # node-node terms + the same logistic covisibility (losses.py, docs/model.md).

@@ -118,6 +118,16 @@ def _osm_name(v: str) -> bool:
     return v == "" or v.lower().endswith((".osm", ".osm.xml"))
 
 
+def _buckets(v) -> bool:
+    from acoid_jax import buckets
+
+    try:
+        buckets.parse(v, 1 << 30)
+    except ValueError:
+        return False
+    return True
+
+
 def _seeds(v) -> bool:
     return all(s >= 0 for s in v)
 
@@ -154,6 +164,7 @@ RULES: dict[str, tuple[Any, str]] = {
     "train.weight_decay": (_non_negative, ">= 0"),
     "train.clip_norm": (_non_negative, ">= 0 (0 = no clipping)"),
     "train.microbatch": (_non_negative, ">= 0 (0 = the whole batch)"),
+    "train.buckets": (_buckets, "'off', 'auto' or capacities >= 1 like '16,24'"),
     "train.gamma": (_positive, "> 0"),
     "train.delta_p": (_non_negative, ">= 0"),
     "train.delta_n": (_non_negative, ">= 0"),

@@ -145,3 +145,20 @@ def retrieval_auc(pairs: PairEmbeddings) -> float:
 def diagnose(pairs: PairEmbeddings) -> dict[str, float]:
     """{"node_acc", "retrieval_auc"} of a split's embeddings."""
     return {"node_acc": node_accuracy(pairs), "retrieval_auc": retrieval_auc(pairs)}
+
+
+PLATEAU = 0.005  # node accuracy within which later evaluations count as no better
+
+
+def plateau_step(rows: list[dict]) -> int:
+    """Where a learning curve stops improving: the first evaluated step after which no
+    later evaluation beats its validation node accuracy by more than PLATEAU (rows:
+    training-log rows with "step" and "val_node_acc", in step order)."""
+    rows = [r for r in rows if "val_node_acc" in r]
+    if not rows:
+        raise ValueError("no evaluated rows (val_node_acc) to find a plateau in")
+    acc = [r["val_node_acc"] for r in rows]
+    for i, a in enumerate(acc):
+        if all(b <= a + PLATEAU for b in acc[i + 1 :]):
+            return rows[i]["step"]
+    return rows[-1]["step"]

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from acoid_jax import buckets, model, tracing
 from acoid_jax import data as data_lib
-from acoid_jax import model, tracing
 from acoid_jax.batching import padded_chunks
 from acoid_jax.chunking import chunked_vmap
 from acoid_jax.sharing import Embeddings, PairEmbeddings
@@ -61,13 +61,20 @@ def _check_feat_dim(params, data: data_lib.PairData, what: str = "the data") -> 
         )
 
 
-def embed_split(params, model_cfg, data: data_lib.PairData, batch: int = 64) -> PairEmbeddings:
+def embed_split(
+    params, model_cfg, data: data_lib.PairData, batch: int = 64, capacities=None
+) -> PairEmbeddings:
     """Current-frame embeddings of every pair of `data` (PairData with P pairs).
 
     Chunks of a fixed size min(batch, next power of two >= P), the last one padded by
     repeating the last pair, so one program serves every chunk (and every split of at
     least `batch` pairs). Returns PairEmbeddings with m [P, O, D], mask [P, O], z [P, D],
     obj [P, O] (-1 on invalid slots).
+
+    `capacities` (ascending slot counts, the last = O; `buckets.capacities`): pairs are
+    embedded in groups cut to the smallest capacity that holds them (one program per
+    capacity and chunk size) and padded back to O; the same embeddings as the full grid
+    up to float rounding (tested), at the cost of the slots the scenes use.
     """
     n = data.size
     if n == 0:
@@ -75,10 +82,49 @@ def embed_split(params, model_cfg, data: data_lib.PairData, batch: int = 64) -> 
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     _check_feat_dim(params, data)
+    slots = int(data.ego.mask.shape[-1])
+    if capacities is None or len(capacities) < 2:
+        return _embed_all(params, model_cfg, data, batch)
+    cap = buckets.capacity_of(buckets.pair_occupancy(data.pair), tuple(capacities))
+    parts = [
+        (idx, _pad_slots(_embed_all(params, model_cfg, data.take(idx), batch, c), slots))
+        for c, idx in buckets.groups(cap)
+    ]
+    return _scatter(parts)
+
+
+def _embed_all(params, model_cfg, data, batch: int, slots: int | None = None) -> PairEmbeddings:
+    """embed_split over the whole of `data`, its grids cut to `slots` (None: as they are)."""
+    n = data.size
     chunk = min(int(batch), 1 << (n - 1).bit_length())
     fn = _embed_program(model_cfg)
     outs = []
     for c in padded_chunks(n, chunk):
-        part = data.take(c.index)
+        part = data.take(c.index).pair
+        if slots is not None:
+            part = buckets.cut_pair(part, slots)
         outs.append(fn(params, part.ego, part.collab))  # dispatched async; gathered below
     return jax.tree.map(lambda *x: jnp.concatenate(x)[:n], *outs)
+
+
+def _pad_slots(e: PairEmbeddings, slots: int) -> PairEmbeddings:
+    """Slot axis of m [P, o, D], mask and obj [P, o] padded to `slots` (masked, obj -1)."""
+
+    def side(s: Embeddings) -> Embeddings:
+        extra = slots - s.mask.shape[1]
+        return Embeddings(
+            m=jnp.pad(s.m, ((0, 0), (0, extra), (0, 0))),
+            mask=jnp.pad(s.mask, ((0, 0), (0, extra))),
+            z=s.z,
+            obj=jnp.pad(s.obj, ((0, 0), (0, extra)), constant_values=-1),
+        )
+
+    return PairEmbeddings(ego=side(e.ego), col=side(e.col))
+
+
+def _scatter(parts) -> PairEmbeddings:
+    """The groups' embeddings [(indices, PairEmbeddings)] put back in split order."""
+    index = np.concatenate([idx for idx, _ in parts])
+    order = np.argsort(index, kind="stable")
+    joined = jax.tree.map(lambda *x: jnp.concatenate(x), *(e for _, e in parts))
+    return jax.tree.map(lambda a: a[order], joined)

@@ -187,13 +187,16 @@ def fit(
     max_minutes: float = 0.0,
     desc: str = "train",
     quiet: bool = True,
+    max_traces: int = 1,
 ) -> FitResult:
     """Steps `start` .. `steps` - 1 of `stepper` on batches `batch_at(step)` (host arrays).
 
     Each step's loss is checked on the host: a non-finite one stops the run with the
-    previous parameters (and checkpoint) kept. A second trace of the step is an error.
+    previous parameters (and checkpoint) kept. A second trace of the step is an error
+    (past `max_traces`: one per batch shape, for batches of a few slot capacities).
     summarize(aux) -> extra row entries; evaluate(params) -> validation entries (prefixed
-    "val_"), every `eval_every` steps and at the last one. With `run`, process 0 appends
+    "val_", with "time_s": wall seconds since this call began), every `eval_every` steps
+    and at the last one. With `run`, process 0 appends
     every row to run.out/metrics.jsonl and checkpoints every `run.checkpoint_every` steps,
     at the end and on a time stop. `max_minutes` > 0 stops on the wall clock (off by
     default: results must not depend on the machine).
@@ -220,8 +223,10 @@ def fit(
             print(f"error: loss is {value} at step {step + 1}; stopping.{where}", file=sys.stderr)
             break
         params, opt_state = new_params, new_state
-        if stepper.n_traces() > 1:
-            raise RuntimeError(f"train step retraced ({stepper.n_traces()} traces)")
+        if stepper.n_traces() > max_traces:
+            raise RuntimeError(
+                f"train step retraced ({stepper.n_traces()} traces, at most {max_traces})"
+            )
         done = step + 1
         seen += int(jax.tree_util.tree_leaves(pairs)[0].shape[0])
         row = {"step": done, "loss": value} | (summarize(aux) if summarize else {})
@@ -232,6 +237,7 @@ def fit(
             bar.set_postfix({"loss": f"{value:.3f}", "pairs/s": f"{row['pairs_per_s']:.0f}"})
         if evaluate is not None and eval_every > 0 and (done % eval_every == 0 or done == steps):
             row |= {f"val_{k}": v for k, v in evaluate(params).items()}
+            row["time_s"] = time.perf_counter() - t_start  # wall so far, evaluations included
         history.append(row)
         if writer:
             _append_jsonl(run.out / METRICS, row)

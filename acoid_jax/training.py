@@ -21,7 +21,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from acoid_jax import checkpoint, losses, migrate, model, optim
+from acoid_jax import buckets, checkpoint, losses, migrate, model, optim
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax import graph as graph_lib
@@ -147,27 +147,61 @@ def as_pairs(d: data_lib.PairData, sharding=None) -> graph_lib.Pair:
     return jax.device_put(pair, sharding) if sharding is not None else pair
 
 
+def capacities(tcfg, d: data_lib.PairData) -> tuple[int, ...]:
+    """The slot capacities of `tcfg.buckets` for data `d` (its own O the largest)."""
+    return buckets.parse(tcfg.buckets, int(d.ego.mask.shape[-1]))
+
+
 def evaluate_split(
     params, d: data_lib.PairData, batch: int, mcfg, tcfg, diagnose=True, mesh=None
 ) -> dict:
     """Mean loss, node accuracy and (with `diagnose`) the covisibility retrieval AUC
-    (`diagnostics.retrieval_auc`) over a whole split (fixed batch shape)."""
+    (`diagnostics.retrieval_auc`) over a whole split (fixed batch shape; with
+    `tcfg.buckets`, one per slot capacity, the pairs grouped by the slots they use)."""
     mesh = mesh or data_mesh()
     program = _eval_program(mcfg, tcfg, mesh)
     batch_sh = NamedSharding(mesh, P("data"))
+    caps = capacities(tcfg, d) if d.size else ()
+    cap = buckets.capacity_of(buckets.pair_occupancy(d.pair), caps) if len(caps) > 1 else None
+    groups = buckets.groups(cap) if cap is not None else [(None, np.arange(d.size))]
     tot = np.zeros(3)
-    for chunk in padded_chunks(d.size, batch) if d.size else ():
-        pairs = as_pairs(d.take(chunk.index), batch_sh)
-        w = jax.device_put(chunk.real.astype(np.float32), batch_sh)
-        tot += np.array([float(x) for x in program(params, pairs, w)])
+    for slots, idx in groups if d.size else ():
+        for chunk in padded_chunks(idx.size, batch):
+            pairs = d.take(idx[chunk.index]).pair
+            pairs = buckets.cut_pair(pairs, slots) if slots is not None else pairs
+            w = jax.device_put(chunk.real.astype(np.float32), batch_sh)
+            tot += np.array([float(x) for x in program(params, as_pairs_of(pairs, batch_sh), w)])
     out = {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
     if diagnose:
         from acoid_jax import diagnostics, embedding
 
         out["retrieval_auc"] = diagnostics.retrieval_auc(
-            embedding.embed_split(params, mcfg, d, batch)
+            embedding.embed_split(params, mcfg, d, batch, caps if len(caps) > 1 else None)
         )
     return out
+
+
+def as_pairs_of(pair: graph_lib.Pair, sharding=None) -> graph_lib.Pair:
+    return jax.device_put(pair, sharding) if sharding is not None else pair
+
+
+def batches(tcfg, d: data_lib.PairData) -> tuple[Any, int]:
+    """(step -> the host Pair batch of that step, how many batch shapes there are).
+
+    Off: `batch_indices` over the full grid (one shape). With `tcfg.buckets`: batches
+    grouped by slot capacity (`buckets.sampler`), each cut to its capacity."""
+    caps = capacities(tcfg, d)
+    if len(caps) < 2:
+        return (lambda step: d.take(batch_indices(d.size, tcfg.batch, step, tcfg.seed)).pair), 1
+    sample = buckets.sampler(
+        buckets.capacity_of(buckets.pair_occupancy(d.pair), caps), tcfg.batch, tcfg.seed
+    )
+
+    def batch_at(step: int) -> graph_lib.Pair:
+        b = sample(step)
+        return buckets.cut_pair(d.take(b.index).pair, b.capacity)
+
+    return batch_at, len(caps)
 
 
 # ----------------------------------------------------------------------------------
@@ -242,13 +276,12 @@ def train(
     evaluate = None
     if val_data is not None and val_data.size:
         evaluate = lambda p: evaluate_split(p, val_data, tcfg.batch, mcfg, tcfg, mesh=mesh)  # noqa: E731
+    batch_at, shapes = batches(tcfg, train_data)
     return stepper_lib.fit(
         make_stepper(opt, mcfg, tcfg, mesh),
         params,
         state,
-        lambda step: as_pairs(
-            train_data.take(batch_indices(train_data.size, tcfg.batch, step, tcfg.seed))
-        ),
+        batch_at,
         steps=tcfg.steps if steps is None else steps,
         start=start,
         summarize=lambda c: {"train_node_acc": float(c.hits) / max(float(c.count), 1)},
@@ -259,4 +292,5 @@ def train(
         ),
         max_minutes=tcfg.max_minutes,
         quiet=quiet,
+        max_traces=shapes,
     )

@@ -29,8 +29,6 @@ from acoid_jax import baselines, cli, diagnostics, pipeline, training
 from acoid_jax import config as config_lib
 from acoid_jax.baselines import protocol
 
-PLATEAU = 0.005  # node accuracy within which later evaluations count as no better
-
 
 def parse(argv):
     p = C.experiment_parser(__doc__)
@@ -42,16 +40,6 @@ def parse(argv):
     p.add_argument("--tag", default=None)
     p.add_argument("--method", default="ours", choices=("ours", *pipeline.BASELINE_NAMES))
     return C.parse(p, argv)
-
-
-def plateau_step(rows: list[dict]) -> int:
-    """The first evaluated step after which no later evaluation improves node accuracy
-    by more than PLATEAU."""
-    acc = [r["val_node_acc"] for r in rows]
-    for i, a in enumerate(acc):
-        if all(b <= a + PLATEAU for b in acc[i + 1 :]):
-            return rows[i]["step"]
-    return rows[-1]["step"]
 
 
 def baseline_history(name: str, cfg, splits, args) -> list[dict]:
@@ -114,10 +102,12 @@ def main(argv=None) -> int:
         except ImportError as err:
             print(f"note: {err}")
         best = max(rows, key=lambda r: r["val_node_acc"])
+        plateau = diagnostics.plateau_step(rows)
+        steps = cfg.train.steps if args.method == "ours" else C.fit_options(args)["steps"]
         print(
-            f"[{tag}] {len(splits['train'].run)} training pairs, {cfg.train.steps} steps "
+            f"[{tag}] {len(splits['train'].run)} training pairs, {steps} steps "
             f"({time.perf_counter() - t0:.0f} s): best val node acc {best['val_node_acc']:.4f} "
-            f"at step {best['step']}, plateau from step {plateau_step(rows)}; references "
+            f"at step {best['step']}, plateau from step {plateau}; references "
             + ", ".join(f"{k} {v['node_acc']:.4f}" for k, v in refs.items())
             + f"; config {config_lib.to_dict(cfg)['train']}"
         )

@@ -118,3 +118,15 @@ def test_trained_model_beats_current_frame_reference_on_synthetic_data(tmp_path)
     # Covisibility is random in this synthetic street (no geometry decides it), so the
     # AUC is only checked to be logged at every evaluation.
     assert all(0.0 < res.history[i]["val_retrieval_auc"] < 1.0 for i in (99, 199))
+
+
+def test_plateau_step_is_the_first_evaluation_no_later_one_beats():
+    rows = [{"step": 0, "loss": 1.0}] + [
+        {"step": s, "val_node_acc": a}
+        for s, a in ((100, 0.5), (200, 0.70), (300, 0.703), (400, 0.69), (500, 0.704))
+    ]
+    assert diagnostics.plateau_step(rows) == 200  # later gains <= 0.5 points
+    rows.append({"step": 600, "val_node_acc": 0.72})
+    assert diagnostics.plateau_step(rows) == 600
+    with pytest.raises(ValueError, match="no evaluated rows"):
+        diagnostics.plateau_step([{"step": 1, "loss": 0.0}])
