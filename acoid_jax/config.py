@@ -82,11 +82,12 @@ class TrainConfig:
     clip_norm: float = 1.0
     # Pairs per gradient chunk: a larger batch is split into equal chunks whose gradients
     # are summed in a lax.scan (the same mean gradient), because on a CPU the activations
-    # of one big vmapped batch outgrow the caches. Paper size, 2-core CPU, same run:
-    # 256 pairs 23.5-28.2 pairs/s whole, 37.0 in chunks of 64, 39.5 in chunks of 32;
-    # 64 pairs 32.8-34.2 whole, 37.1-37.6 in chunks of 32. 0 = the whole batch at once;
-    # used only when it divides train.batch (the default batch 32 is one chunk).
-    microbatch: int = 32
+    # of one big vmapped batch outgrow the caches. Paper size, 2-core Intel Xeon, batch
+    # 32, side by side: chunks of 8 train 1.28x the pairs/s of one chunk of 32, 16 1.15x
+    # (benchmarks/README.md); the default command's 800 steps take 1.22x less wall time.
+    # 0 = the whole batch at once; used only when it divides train.batch. (The
+    # experiments' tables were made at 32, which experiments/_common.py keeps.)
+    microbatch: int = 8
     # Slot capacities of the training batches (acoid_jax.buckets): "off" = every batch
     # at data.slots; "auto" = 16, 24 and data.slots; or a list like "20,24,28". Batches are
     # then grouped by the slots their pairs use, each capacity compiled once. Same

@@ -5,7 +5,7 @@
 
 For each size and batch B it reports, measured in one process side by side:
 - embed: graphs/s of jit(vmap(model.embed)) on B graphs,
-- train: pairs/s of the real train step (``train.make_stepper``: the paper's circle
+- train: pairs/s of the real train step (``train.make_stepper``: the default
   loss on both windows of B pairs, forward + backward + Adam with clipping), and its
   compile time (lower + compile, cold: the persistent cache is not used here),
 - MFLOP per graph / per pair from XLA's cost analysis and the achieved fraction of this
@@ -26,6 +26,7 @@ Results: benchmarks/results/train_throughput.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -91,6 +92,12 @@ def bench_point(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: floa
     embed = jax.jit(jax.vmap(lambda p, g: model.embed(p, g, mcfg), in_axes=(None, 0)))
     emb = _point(embed, (params, graphs), 2 * batch, min_time)
     step = _point(stepper.step, (params, state, pairs), batch, min_time)
+    if train.chunks(tcfg.microbatch, batch) > 1:
+        # XLA's cost analysis counts a loop body once: count the unchunked step instead
+        whole = train.make_stepper(opt, mcfg, dataclasses.replace(tcfg, microbatch=0))
+        flops = _flops(whole.step.lower(params, state, pairs).compile())
+        step["mflop_per_item"] = flops / batch / 1e6
+        step["gflop_per_s"] = flops / step["wall_s"] / 1e9
     # The jitted step (called as training calls it) must not retrace on a new batch.
     jax.block_until_ready(stepper.step(params, state, pairs))
     traces_before = stepper.n_traces()
@@ -170,7 +177,7 @@ def profile(mcfg: ModelConfig, tcfg: TrainConfig, batch: int, min_time: float) -
             {"phase": name, "wall_s": r["wall_s"], "mflop_per_pair": 2 * r["mflop_per_item"]}
         )
     phases = {
-        "objective forward (embed + circle loss)": (jax.jit(objective), (params, pairs)),
+        "objective forward (embed + loss)": (jax.jit(objective), (params, pairs)),
         "objective forward + backward": (jax.jit(jax.grad(objective)), (params, pairs)),
     }
 
@@ -198,8 +205,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results/train_throughput.json")
     args = ap.parse_args(argv)
 
-    # The paper's training settings (lr 1e-4, clip 1.0, circle loss); steps only
-    # matter to the schedule, which is constant here.
+    # The library's training defaults (lr 1e-4, clip 1.0, contrastive loss, gradient
+    # chunks of train.microbatch pairs); steps only matter to the schedule, constant here.
     tcfg = TrainConfig()
     info = {
         "device": str(jax.devices()[0]),

@@ -52,6 +52,10 @@ SIZES = {
     "model.in_proj": 64,  # (paper: 256)
     "train.lr": 1e-3,
     "data.window": 5,
+    # the published tables were trained in gradient chunks of 32 pairs (the library's
+    # default before it moved to 8): the same mean gradient, but ties in ASAP's top-k
+    # take other subgradients, so 32 is kept to reproduce them to the digit
+    "train.microbatch": 32,
 }
 QUICK = SIZES | {
     "sim.seconds": 10.0,
