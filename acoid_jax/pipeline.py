@@ -25,8 +25,6 @@ choosing τ, for every method.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -34,7 +32,14 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from acoid_jax import baselines, checkpoint, coid_eval, diagnostics, eval_inputs, stepper, training
+from acoid_jax import (
+    baselines,
+    coid_eval,
+    diagnostics,
+    eval_inputs,
+    run_folders,
+    training,
+)
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
@@ -152,7 +157,9 @@ def fit(
     Ours: `training.train` with train.seed = seed into the run folder `out` (validated on
     `data["val"]` where given). A baseline: `baselines.fit` at its defaults (`options`:
     fields of its Config to change), train.batch pairs per step, `steps` (default
-    train.steps: the same budget as ours) and `lr` (default train.lr). A baseline that
+    train.steps: the same budget as ours) and `lr` (default train.lr). A finished run
+    of ours with the same config and training data in `out` is loaded, not retrained
+    (`run_folders.finished_ours`; another run there is an error). A baseline that
     rejects uncertain queries (BDGM) gets its rejection threshold chosen on `data["val"]`
     where given, jointly with τ at the operating point (`protocol.choose_reject`), unless
     `options` sets it. With `out`, a baseline's training writes and resumes a run folder
@@ -161,8 +168,12 @@ def fit(
         if out is None:
             raise ValueError("fit('ours', ...) needs out= (the run folder)")
         cfg = config_lib.update(cfg, "train", "seed", seed)
-        res = training.train(cfg, data["train"], data.get("val"), out, quiet=True)
-        return Ours(res.params, cfg.model)
+        params = run_folders.finished_ours(out, cfg, data["train"])
+        if params is None:
+            meta = run_folders.data_id(data["train"])
+            res = training.train(cfg, data["train"], data.get("val"), out, quiet=True, meta=meta)
+            params = res.params
+        return Ours(params, cfg.model)
     if name not in baselines.BASELINES:
         raise ValueError(f"unknown method {name!r}; allowed: ours, {', '.join(BASELINE_NAMES)}")
     module = baselines.BASELINES[name]
@@ -174,7 +185,7 @@ def fit(
         "lr": cfg.train.lr if lr is None else lr,
         "seed": seed,
     }
-    run, resume = (None, False) if out is None else _baseline_run(out, name, bcfg, data, how)
+    run, resume = (None, False) if out is None else run_folders.baseline(out, name, bcfg, data, how)
     fitted = baselines.fit(module, bcfg, data["train"], **how, run=run, resume=resume)
     if hasattr(module, "reject") and "reject_threshold" not in options and "val" in data:
         # the draws choose_tau makes when scored with the same seed (every caller does);
@@ -187,42 +198,6 @@ def fit(
         )  # fmt: skip
         bcfg = dataclasses.replace(bcfg, reject_threshold=u)
     return Baseline(name, module, bcfg, fitted.params)
-
-
-def _baseline_run(out, name: str, bcfg, data, how: dict) -> tuple[stepper.Run, bool]:
-    """(the run folder `out` of a baseline's training, whether to resume it): a folder
-    holding a checkpoint of the same baseline, settings, training data and seed resumes
-    (a finished one is loaded, nothing trained); of another run, it is an error. The
-    training data is identified by its pairs' runs and steps and a strided sample of their
-    current frames' features and ids (a rebuilt dataset with other sensor settings
-    differs); a change of the baseline's code is not seen: use another folder."""
-    train = data["train"]
-    digest = hashlib.sha256(np.asarray(train.run).tobytes() + np.asarray(train.step).tobytes())
-    sample, every = hashlib.sha256(), max(train.size // 256, 1)
-    for g in (train.ego, train.collab):
-        sample.update(np.ascontiguousarray(g.feat[::every, -1]).tobytes())
-        sample.update(np.ascontiguousarray(g.obj[::every, -1]).tobytes())
-    meta = {
-        "baseline": name,
-        "config": json.loads(json.dumps(dataclasses.asdict(bcfg))),
-        **how,
-        "train_pairs": train.size,
-        "train_digest": digest.hexdigest()[:16],
-        "train_sample": sample.hexdigest()[:16],
-        "feat_dim": int(train.ego.feat.shape[-1]),
-    }
-    out, ckpt = Path(out), Path(out) / stepper.CHECKPOINT
-    resume = ckpt.is_file()
-    if resume:
-        saved = {k: v for k, v in checkpoint.read(ckpt)[1].items() if k != "step"}
-        saved.setdefault("train_sample", meta["train_sample"])  # folders of 2026-12-15 08:00
-        if saved != meta:
-            diff = sorted(k for k in meta.keys() | saved.keys() if meta.get(k) != saved.get(k))
-            raise ValueError(
-                f"{ckpt} holds another run ({', '.join(diff)} differ); use another out"
-            )
-    every = max(int(how["steps"]) // 4, 1)
-    return stepper.Run(out, lambda step: meta | {"step": step}, every), resume
 
 
 def embed(

@@ -254,9 +254,11 @@ def train(
     steps: int | None = None,
     quiet: bool = False,
     mesh: Mesh | None = None,
+    meta: dict | None = None,
 ) -> TrainResult:
     """Train from scratch (or resume from `out`/checkpoint.npz) up to cfg.train.steps,
-    through `stepper.fit` (the loop every method shares)."""
+    through `stepper.fit` (the loop every method shares); `meta`: extra entries of the
+    checkpoint's metadata (e.g. `run_folders.data_id` of the training data)."""
     tcfg, mcfg = cfg.train, cfg.model
     out = Path(out)
     mesh = mesh or data_mesh()
@@ -288,7 +290,9 @@ def train(
         evaluate=evaluate,
         eval_every=tcfg.eval_every,
         run=stepper_lib.Run(
-            out, lambda done: _meta(cfg, done, manifest_hash, feat_dim), tcfg.checkpoint_every
+            out,
+            lambda done: (meta or {}) | _meta(cfg, done, manifest_hash, feat_dim),
+            tcfg.checkpoint_every,
         ),
         max_minutes=tcfg.max_minutes,
         quiet=quiet,

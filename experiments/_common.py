@@ -235,6 +235,19 @@ def appearance_floor(cfg, logs: Sequence[str | Path] | None = None, log=print) -
     return {k: float(np.mean([r[k] for r in res])) for k in ("precision", "recall", "f1")}
 
 
+def datasets(spec: str, scenarios: Sequence[str]) -> dict[str, str]:
+    """{scenario: dataset folder} of a --data SCENARIO=DIR[,SCENARIO=DIR...] flag."""
+    out = {}
+    for item in filter(None, spec.split(",")):
+        scen, sep, path = item.partition("=")
+        if not sep or scen not in scenarios:
+            raise SystemExit(
+                f"--data: expected SCENARIO=DIR (scenarios {tuple(scenarios)}), got {item!r}"
+            )
+        out[scen] = path
+    return out
+
+
 def dataset_test_logs(folder: str | Path) -> list[str]:
     """The test runs' logs a built dataset was made from (its manifest's sources)."""
     sources = data_lib.read_manifest(Path(folder)).get("sources", {})

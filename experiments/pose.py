@@ -3,6 +3,8 @@
     python experiments/pose.py                          # full: 4 scenarios x 3 seeds
     python experiments/pose.py --quick                  # tiny smoke version
     python experiments/pose.py --scenarios normal-1 --seeds 1   # one cell; rows are kept
+    python experiments/pose.py --data normal-1=data/cache/normal-1-<hash>,... --tag pose-scale \
+        --runs table1-scale --steps 1600 --batch 32 --baseline-steps 1600  # Table I's models
 
 For every scenario and training seed: train our model and each baseline (Table I's
 sizes and protocol: k = 4 nodes per round, R = 3 rounds, every τ chosen on the
@@ -16,6 +18,12 @@ merged-position error). Rows:
 * random_sharing: our model's embeddings and matcher, random query nodes
   (policy "random", its own τ chosen on validation with that policy);
 * gcn_gm, dgmc, bdgm: the baselines, random query nodes (`baselines.pose`).
+
+`--data` takes built datasets (as table1.py); `--runs TAG` reads and writes the run
+folders under WORK/runs/TAG (default: the tag), so with Table I's tag and settings its
+trained models are loaded, not retrained (ours must be there, finished, or the script
+stops; a baseline's missing folder is trained into); `--baseline-runs` points the
+baselines elsewhere (e.g. a plateau-budget Table I).
 
 Resumable: rows already in the output CSV (same scenario, method, seed) are kept and not
 recomputed (`--fresh` starts over); results are written after every row. Writes
@@ -32,7 +40,7 @@ from pathlib import Path
 import _common as C
 import numpy as np
 
-from acoid_jax import cli, coid_eval, pipeline, pose_eval
+from acoid_jax import cli, coid_eval, pipeline, pose_eval, run_folders
 from acoid_jax import config as config_lib
 from acoid_jax.baselines import pose as bpose
 
@@ -67,6 +75,20 @@ def parse(argv):
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
     p.add_argument("--tag", default=None, help="output name (default pose / pose-quick)")
     p.add_argument("--fresh", action="store_true", help="ignore rows already in the CSV")
+    p.add_argument(
+        "--data",
+        default="",
+        help="built datasets (`python -m acoid_jax.dataset`) instead of simulating: "
+        "SCENARIO=DIR[,SCENARIO=DIR...]; the other scenarios are simulated",
+    )
+    p.add_argument(
+        "--runs",
+        default=None,
+        help="run folders under WORK/runs/ (default: the tag): ours' <scenario>-s<seed> and "
+        "the baselines' <scenario>-<method>-s<seed>; a finished run of the same settings "
+        "is loaded, not retrained (e.g. Table I's: --runs table1-scale)",
+    )
+    p.add_argument("--baseline-runs", default=None, help="the baselines' (default: --runs)")
     p.add_argument(
         "--sweep-k",
         default="",
@@ -119,10 +141,18 @@ def _context(score: pipeline.Score, t0: float) -> dict:
     }
 
 
-def ours_rows(cfg, splits, out: Path, seed: int, methods, ks=(), log=print) -> dict[str, dict]:
-    """Train ours; {method: row} for ours / ours_ne (one τ, chosen with policy "ours") and
-    random_sharing (its own τ, chosen with policy "random"); `ks`: the bandwidth sweep."""
+def ours_rows(
+    cfg, splits, out: Path, seed: int, methods, ks=(), log=print, require_run: bool = False
+) -> dict[str, dict]:
+    """Train ours (`require_run`: load the finished run in `out`, or stop); {method: row}
+    for ours / ours_ne (one τ, chosen with policy "ours") and random_sharing (its own τ,
+    chosen with policy "random"); `ks`: the bandwidth sweep."""
     t0 = time.perf_counter()
+    if require_run:
+        why = run_folders.ours_status(out, config_lib.update(cfg, "train", "seed", seed),
+                                      splits["train"])  # fmt: skip
+        if why:
+            raise SystemExit(f"--runs: {why} (it would be retrained there)")
     ours = pipeline.fit("ours", cfg, splits, seed=seed, out=out)
     emb = pipeline.embed(ours, cfg, splits, ["val", "test"])
     log(f"    ours (seed {seed}): trained in {time.perf_counter() - t0:.0f} s")
@@ -149,11 +179,14 @@ def ours_rows(cfg, splits, out: Path, seed: int, methods, ks=(), log=print) -> d
     return rows
 
 
-def baseline_row(name: str, cfg, splits, seed: int, args, ks=(), log=print) -> dict:
-    """Train baseline `name`, choose τ on val, pose and fusion on the test split (and the
-    bandwidth sweep over `ks`)."""
+def baseline_row(
+    name: str, cfg, splits, seed: int, args, ks=(), log=print, out: Path | None = None
+) -> dict:
+    """Train baseline `name` (into the run folder `out`, where a finished run of the same
+    settings is loaded instead), choose τ on val, pose and fusion on the test split (and
+    the bandwidth sweep over `ks`)."""
     t0 = time.perf_counter()
-    b = pipeline.fit(name, cfg, splits, seed=seed, **C.fit_options(args))
+    b = pipeline.fit(name, cfg, splits, seed=seed, out=out, **C.fit_options(args))
     tau = pipeline.choose_tau(b, cfg, splits, seed=seed)
     budgets = pipeline.operating_point(cfg)
     g = bpose.pose_grid(
@@ -276,6 +309,9 @@ def main(argv=None) -> int:
     work, out = Path(args.work), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = args.tag or ("pose-quick" if args.quick else "pose")
+    data = C.datasets(args.data, SCENARIOS)
+    runs = work / "runs" / (args.runs or tag)
+    base_runs = work / "runs" / args.baseline_runs if args.baseline_runs else runs
     rows = [] if args.fresh else read_rows(out / f"{tag}.csv")
     have = {(r["scenario"], r["method"], int(r["seed"])) for r in rows}
     t0, sizes = time.perf_counter(), None
@@ -306,17 +342,20 @@ def main(argv=None) -> int:
             print(f"[{scen}] every row already in {tag}.csv")
             continue
         print(f"[{scen}] data ({time.perf_counter() - t0:.0f} s)")
-        splits = pipeline.splits(cfg, log=lambda s: print("   ", s))
+        names = ("train", "val", "test")
+        splits = pipeline.splits(cfg, data.get(scen), names, log=lambda s: print("   ", s))
         for seed in seeds:
             mine = [m for m, s in todo if s == seed]
             if set(mine) & set(OURS):
-                run = work / "runs" / tag / f"{scen}-s{seed}"
-                for name, r in ours_rows(cfg, splits, run, seed, mine, ks).items():
+                run = runs / f"{scen}-s{seed}"
+                got = ours_rows(cfg, splits, run, seed, mine, ks, require_run=bool(args.runs))
+                for name, r in got.items():
                     rows.append({"scenario": scen, "method": name, "seed": seed, **r})
                     computed[0] += 1
                 flush()
             for name in [m for m in mine if m not in OURS]:
-                r = baseline_row(name, cfg, splits, seed, args, ks)
+                out_b = base_runs / f"{scen}-{name}-s{seed}"
+                r = baseline_row(name, cfg, splits, seed, args, ks, out=out_b)
                 rows.append({"scenario": scen, "method": name, "seed": seed, **r})
                 computed[0] += 1
                 flush()  # a long run that is stopped keeps every finished row

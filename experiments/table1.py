@@ -68,13 +68,7 @@ def parse(argv):
 
 def datasets(spec: str) -> dict[str, str]:
     """{scenario: dataset folder} of --data."""
-    out = {}
-    for item in filter(None, spec.split(",")):
-        scen, sep, path = item.partition("=")
-        if not sep or scen not in SCENARIOS:
-            raise SystemExit(f"--data: expected SCENARIO=DIR (scenarios {SCENARIOS}), got {item!r}")
-        out[scen] = path
-    return out
+    return C.datasets(spec, SCENARIOS)
 
 
 # ------------------------------------------------------------------------------ parts

@@ -219,6 +219,13 @@ def test_pose_smoke(tmp_path):
     out = run("pose.py", "--quick", *args)
     assert "every row already in pose-quick.csv" in out
     assert rows(tmp_path / "r" / "pose-quick.csv") == got
+    # Another tag reading the first one's run folders loads its models (nothing trained
+    # into a folder of its own) and scores them to the same numbers.
+    run("pose.py", "--quick", *args, "--tag", "again", "--runs", "pose-quick")
+    assert not (tmp_path / "w" / "runs" / "again").exists()
+    again = rows(tmp_path / "r" / "again.csv")
+    keep = ("method", "success_rate", "f1", "tau", "corr_per_pair")
+    assert [{k: r[k] for k in keep} for r in again] == [{k: r[k] for k in keep} for r in got]
 
 
 def test_scripts_edit_no_path_and_run_nothing_at_import():

@@ -201,6 +201,31 @@ def test_a_baseline_run_folder_is_reused_resumed_or_refused(setup, tmp_path):
         pipeline.fit("gcn_gm", CFG, splits | {"train": other}, seed=1, steps=3, out=out)
 
 
+def test_a_finished_run_of_ours_is_loaded_and_another_retrained(setup, tmp_path):
+    from acoid_jax import run_folders
+
+    splits, out = setup["splits"], tmp_path / "ours"
+    cfg = config.apply_overrides(CFG, ["--train.steps", "2"])
+    assert "no checkpoint" in run_folders.ours_status(out, cfg, splits["train"])
+    first = pipeline.fit("ours", cfg, splits, seed=1, out=out)
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    seeded = config.update(cfg, "train", "seed", 1)
+    assert run_folders.ours_status(out, seeded, splits["train"]) == ""
+    again = pipeline.fit("ours", cfg, splits, seed=1, out=out)  # loaded, not trained
+    assert (out / "metrics.jsonl").read_text().splitlines() == lines
+    for a, b in zip(jax.tree.leaves(first.params), jax.tree.leaves(again.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = splits["train"]._replace(
+        ego=splits["train"].ego._replace(feat=splits["train"].ego.feat + 1)
+    )
+    assert "other data" in run_folders.ours_status(out, seeded, other)
+    assert "train.seed differ" in run_folders.ours_status(out, cfg, splits["train"])
+    longer = config.update(seeded, "train", "steps", 3)
+    assert "train.steps" in run_folders.ours_status(out, longer, splits["train"])
+    pipeline.fit("ours", longer, splits, seed=1, out=out)  # another run: trained again
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 3
+
+
 def test_fit_takes_baseline_options_and_chooses_bdgm_rejection_on_val(setup):
     splits, small = setup["splits"], {"width": 8, "kernel_size": 3, "mc_samples": 2}
     got = pipeline.fit("bdgm", CFG, splits, seed=1, steps=1, options=small)

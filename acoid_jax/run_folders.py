@@ -1,0 +1,95 @@
+"""Training run folders that experiments reuse: which training data a run saw, whether a
+folder holds a finished run of given settings, and the baselines' resumable folders.
+
+A run is identified by its settings and its training data; the data by its pairs' runs
+and steps and a strided sample of their current frames' features and ids (`data_id`:
+a rebuilt dataset with other sensor settings differs). A change of the code is not
+seen: use another folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from acoid_jax import checkpoint, eval_inputs, migrate, stepper
+from acoid_jax import config as config_lib
+from acoid_jax import data as data_lib
+
+
+def data_id(train: data_lib.PairData) -> dict:
+    """{"train_pairs", "train_digest", "train_sample"} of a training split."""
+    digest = hashlib.sha256(np.asarray(train.run).tobytes() + np.asarray(train.step).tobytes())
+    sample, every = hashlib.sha256(), max(train.size // 256, 1)
+    for g in (train.ego, train.collab):
+        sample.update(np.ascontiguousarray(g.feat[::every, -1]).tobytes())
+        sample.update(np.ascontiguousarray(g.obj[::every, -1]).tobytes())
+    return {
+        "train_pairs": train.size,
+        "train_digest": digest.hexdigest()[:16],
+        "train_sample": sample.hexdigest()[:16],
+    }
+
+
+def ours_status(out, cfg: config_lib.Config, train: data_lib.PairData) -> str:
+    """Why the folder `out` does not hold a finished run of ours with config `cfg` on
+    `train`, or "" when it does. A run written before its data was recorded (before
+    2026-12-15 session 8) is identified by its config alone."""
+    ckpt = Path(out) / stepper.CHECKPOINT
+    if not ckpt.is_file():
+        return f"no checkpoint in {out}"
+    try:
+        _, meta = checkpoint.read(ckpt)
+        saved = migrate.config(meta["config"])
+    except (checkpoint.CheckpointError, KeyError, TypeError, ValueError) as err:
+        return f"{ckpt} is unreadable: {err}"
+    if saved != cfg:
+        a, b = config_lib.to_dict(saved), config_lib.to_dict(cfg)
+        diff = [f"{s}.{k}" for s in b for k in b[s] if a.get(s, {}).get(k) != b[s][k]]
+        return f"{ckpt} was trained with another config ({', '.join(diff)} differ)"
+    if int(meta.get("step", -1)) < cfg.train.steps:
+        return f"{ckpt} stopped at step {meta.get('step')} of {cfg.train.steps}"
+    if int(meta.get("feat_dim", -1)) != int(train.ego.feat.shape[-1]):
+        return f"{ckpt} was trained on another feature size"
+    want = data_id(train)
+    if any(k in meta and meta[k] != v for k, v in want.items()):
+        return f"{ckpt} was trained on other data"
+    return ""
+
+
+def finished_ours(out, cfg: config_lib.Config, train: data_lib.PairData):
+    """The params of a finished run of ours in `out` (`ours_status`), else None."""
+    if ours_status(out, cfg, train):
+        return None
+    params, _, _ = eval_inputs.load_checkpoint(Path(out))
+    return params
+
+
+def baseline(out, name: str, bcfg, data, how: dict) -> tuple[stepper.Run, bool]:
+    """(the run folder `out` of a baseline's training, whether to resume it): a folder
+    holding a checkpoint of the same baseline, settings, training data and seed resumes
+    (a finished one is loaded, nothing trained); of another run, it is an error."""
+    train = data["train"]
+    meta = {
+        "baseline": name,
+        "config": json.loads(json.dumps(dataclasses.asdict(bcfg))),
+        **how,
+        **data_id(train),
+        "feat_dim": int(train.ego.feat.shape[-1]),
+    }
+    out, ckpt = Path(out), Path(out) / stepper.CHECKPOINT
+    resume = ckpt.is_file()
+    if resume:
+        saved = {k: v for k, v in checkpoint.read(ckpt)[1].items() if k != "step"}
+        saved.setdefault("train_sample", meta["train_sample"])  # folders of 2026-12-15 08:00
+        if saved != meta:
+            diff = sorted(k for k in meta.keys() | saved.keys() if meta.get(k) != saved.get(k))
+            raise ValueError(
+                f"{ckpt} holds another run ({', '.join(diff)} differ); use another out"
+            )
+    every = max(int(how["steps"]) // 4, 1)
+    return stepper.Run(out, lambda step: meta | {"step": step}, every), resume
