@@ -162,5 +162,9 @@ def test_training_through_the_mapped_split_is_bitwise_the_same(tmp_path):
     assert all(
         np.asarray(a).tobytes() == np.asarray(b).tobytes() for a, b in zip(*leaves, strict=True)
     )
-    rows = [[{k: v for k, v in r.items() if "per_s" not in k} for r in run.history] for run in runs]
+    timed = ("per_s", "time_s")  # wall-clock entries differ run to run
+    rows = [
+        [{k: v for k, v in r.items() if not any(t in k for t in timed)} for r in run.history]
+        for run in runs
+    ]
     assert json.dumps(rows[0]) == json.dumps(rows[1]) and "val_loss" in json.dumps(rows[0])
