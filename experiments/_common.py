@@ -235,6 +235,16 @@ def appearance_floor(cfg, logs: Sequence[str | Path] | None = None, log=print) -
     return {k: float(np.mean([r[k] for r in res])) for k in ("precision", "recall", "f1")}
 
 
+def add_datasets_flag(p) -> None:
+    """--data SCENARIO=DIR[,...]: built datasets per scenario (read by `datasets`)."""
+    p.add_argument(
+        "--data",
+        default="",
+        help="built datasets (`python -m acoid_jax.dataset`) instead of simulating: "
+        "SCENARIO=DIR[,SCENARIO=DIR...]; the other scenarios are simulated",
+    )
+
+
 def datasets(spec: str, scenarios: Sequence[str]) -> dict[str, str]:
     """{scenario: dataset folder} of a --data SCENARIO=DIR[,SCENARIO=DIR...] flag."""
     out = {}

@@ -75,12 +75,7 @@ def parse(argv):
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
     p.add_argument("--tag", default=None, help="output name (default pose / pose-quick)")
     p.add_argument("--fresh", action="store_true", help="ignore rows already in the CSV")
-    p.add_argument(
-        "--data",
-        default="",
-        help="built datasets (`python -m acoid_jax.dataset`) instead of simulating: "
-        "SCENARIO=DIR[,SCENARIO=DIR...]; the other scenarios are simulated",
-    )
+    C.add_datasets_flag(p)
     p.add_argument(
         "--runs",
         default=None,

@@ -48,12 +48,7 @@ def parse(argv):
     p.add_argument("--methods", default=",".join(C.METHODS))
     p.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick: 0)")
     p.add_argument("--tag", default=None, help="output name (default table1 / table1-quick)")
-    p.add_argument(
-        "--data",
-        default="",
-        help="built datasets (`python -m acoid_jax.dataset`) instead of simulating: "
-        "SCENARIO=DIR[,SCENARIO=DIR...]; the other scenarios are simulated",
-    )
+    C.add_datasets_flag(p)
     p.add_argument(
         "--merge", action="store_true", help="only merge the finished parts into the table"
     )
