@@ -170,7 +170,7 @@ def evaluate_split(
             pairs = d.take(idx[chunk.index]).pair
             pairs = buckets.cut_pair(pairs, slots) if slots is not None else pairs
             w = jax.device_put(chunk.real.astype(np.float32), batch_sh)
-            tot += np.array([float(x) for x in program(params, as_pairs_of(pairs, batch_sh), w)])
+            tot += np.array([float(x) for x in program(params, jax.device_put(pairs, batch_sh), w)])
     out = {"loss": tot[0] / max(d.size, 1), "node_acc": tot[1] / max(tot[2], 1)}
     if diagnose:
         from acoid_jax import diagnostics, embedding
@@ -179,10 +179,6 @@ def evaluate_split(
             embedding.embed_split(params, mcfg, d, batch, caps if len(caps) > 1 else None)
         )
     return out
-
-
-def as_pairs_of(pair: graph_lib.Pair, sharding=None) -> graph_lib.Pair:
-    return jax.device_put(pair, sharding) if sharding is not None else pair
 
 
 def batches(tcfg, d: data_lib.PairData) -> tuple[Any, int]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -33,15 +32,10 @@ import numpy as np
 
 from acoid_jax import buckets, config, embedding, model, pipeline, training
 
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+try:  # run as `python benchmarks/bucket_throughput.py` or `python -m benchmarks...`
+    from benchmarks.pose_throughput import cpu_model
+except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
+    from pose_throughput import cpu_model
 
 
 def setting(name: str, data, mcfg, steps: int, pairs: int):

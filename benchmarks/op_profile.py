@@ -31,11 +31,11 @@ from acoid_jax import data, model, training
 from acoid_jax.config import TrainConfig
 
 try:  # run as `python benchmarks/op_profile.py` or `python -m benchmarks...`
-    from benchmarks.bucket_throughput import cpu_model
     from benchmarks.embed_throughput import SIZES
+    from benchmarks.pose_throughput import cpu_model
 except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from bucket_throughput import cpu_model
     from embed_throughput import SIZES
+    from pose_throughput import cpu_model
 
 WRAPPERS = ("ThunkExecutor", "SlinkyThreadPool", "Await")
 
