@@ -37,6 +37,8 @@ class SimConfig:
     seconds: float = 60.0  # simulated seconds per run
     equipped: int = 0  # connected vehicles per run; 0 = the scenario's own number
     sensor: str = _choice("camera", "camera", "lidar360")
+    pose_noise: float = 1.0  # times the sensor's object position and yaw noise (0 = exact)
+    detection_noise: float = 1.0  # times its miss probabilities and false-positive rate
     hz: float = 10.0  # logged frames per second
     workers: int = 2  # parallel SUMO processes
     logs: str = "data/logs"  # where .mcap logs are written

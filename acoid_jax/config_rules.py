@@ -141,6 +141,8 @@ RULES: dict[str, tuple[Any, str]] = {
     "sim.seconds": (_positive, "> 0"),
     "sim.equipped": (_non_negative, ">= 0 (0 = the scenario's own number)"),
     "sim.hz": (_positive, "> 0"),
+    "sim.pose_noise": (_non_negative, ">= 0 (1 = the sensor preset's own noise)"),
+    "sim.detection_noise": (_non_negative, ">= 0 (1 = the sensor preset's own rates)"),
     "sim.workers": (_at_least_1, ">= 1"),
     "sim.logs": (bool, "a folder name (not empty)"),
     "data.window": (_at_least_1, ">= 1"),

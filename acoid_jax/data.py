@@ -297,7 +297,12 @@ def log_path(cfg: Config, seed: int) -> Path:
     """Where the run of `seed` is logged; the name carries what the run depends on."""
     scen = Path(cfg.sim.net).name.split(".net.xml")[0] if cfg.sim.net else cfg.sim.scenario
     eq = f"-eq{cfg.sim.equipped}" if cfg.sim.equipped else ""
-    tag = f"{scen}-s{seed}-{cfg.sim.seconds:g}s-{cfg.sim.sensor}-{cfg.sim.hz:g}hz{eq}"
+    noise = "".join(
+        f"-{k}{v:g}"
+        for k, v in (("pn", cfg.sim.pose_noise), ("dn", cfg.sim.detection_noise))
+        if v != 1.0
+    )  # the presets' own noise keeps the names of the logs written before the option
+    tag = f"{scen}-s{seed}-{cfg.sim.seconds:g}s-{cfg.sim.sensor}-{cfg.sim.hz:g}hz{eq}{noise}"
     return Path(cfg.sim.logs) / f"{tag}.mcap"
 
 

@@ -15,8 +15,10 @@ unless there are two cores per worker.
 Like every command it takes ``--config FILE`` and ``--section.key value``: every default
 is the ``[sim]`` section's, and the flags are aliases that override it: ``--scenario``
 (sim.scenario; a comma list runs each), ``--net`` (sim.net), ``--osm`` (sim.osm),
-``--seconds``, ``--equipped``, ``--sensor``, ``--hz``, ``--workers`` (sim.*), ``--out``
-(default sim.logs).
+``--seconds``, ``--equipped``, ``--sensor``, ``--hz``, ``--workers``, ``--pose-noise``,
+``--detection-noise`` (sim.*), ``--out`` (default sim.logs). The two noise levels scale
+the sensor preset's object position / yaw noise and its miss / false-positive rates
+(1 = the preset; `acoid_jax.sim.sensor.with_noise`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ SIM_FLAGS = (
     ("sensor", "sensor"),
     ("hz", "hz"),
     ("workers", "workers"),
+    ("pose_noise", "pose_noise"),
+    ("detection_noise", "detection_noise"),
 )
 
 
@@ -64,6 +68,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--sensor", choices=["camera", "lidar360"], help="sim.sensor")
     ap.add_argument("--hz", type=float, help="sensor frame rate (sim.hz)")
+    ap.add_argument(
+        "--pose-noise",
+        type=float,
+        help="times the sensor's object position and yaw noise (sim.pose_noise; 1 = preset)",
+    )
+    ap.add_argument(
+        "--detection-noise",
+        type=float,
+        help="times the sensor's miss and false-positive rates (sim.detection_noise; 1 = preset)",
+    )
     ap.add_argument("--warmup", type=float, default=None, help="simulated seconds before recording")
     ap.add_argument(
         "--scene-hz", type=float, default=1.0, help="rate of the Foxglove /scene channel (0 = off)"
@@ -108,6 +122,7 @@ def main(argv=None) -> int:
         return int(e.code or 0)
     from acoid_jax.progress import bar
     from acoid_jax.sim import SimError, resolve, run_many
+    from acoid_jax.sim import sensor as sensor_lib
     from acoid_jax.sim.runner import check_out_dir
     from acoid_jax.sim.sumo_proc import default_pipeline
 
@@ -136,7 +151,7 @@ def main(argv=None) -> int:
     common = dict(
         out_dir=out,
         equipped=sim.equipped or None,
-        sensor=sim.sensor,
+        sensor=sensor_lib.of_config(sim),
         hz=sim.hz,
         warmup=args.warmup,
         scene_hz=args.scene_hz,

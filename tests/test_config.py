@@ -76,6 +76,8 @@ def test_file_then_overrides_precedence(tmp_path):
         ),
         (["--model.normalize", "maybe"], "model.normalize: expected a boolean"),
         (["--model.width", "30"], "multiple of model.heads"),
+        (["--sim.pose_noise", "-1"], "sim.pose_noise"),
+        (["--sim.detection_noise", "-0.5"], "sim.detection_noise"),
         (["--train.steps"], "missing value"),
         (["train.steps", "3"], "unexpected argument"),
     ],

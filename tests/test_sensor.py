@@ -13,8 +13,10 @@ from acoid_jax.sim.sensor import (
     Scene,
     assign_tracks,
     new_tracker,
+    of_config,
     to_local,
     visibility,
+    with_noise,
 )
 
 CAMERA = SENSOR_PRESETS["camera"]
@@ -127,6 +129,40 @@ def test_sense_noiseless_matches_geometry():
     np.testing.assert_allclose(det.yaw, [0.3, 0.0], atol=1e-6)
     assert det.appearance.shape == (2, 32) and det.appearance.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(det.appearance, axis=1), 1.0, atol=1e-5)
+
+
+def test_with_noise_scales_the_pose_and_the_detection_terms():
+    assert with_noise(CAMERA) is CAMERA and with_noise(LIDAR, 1.0, 1.0) is LIDAR
+    got = with_noise(CAMERA, pose=2.0, detection=3.0)
+    assert (got.pos_sigma_m, got.pos_sigma_rel, got.yaw_sigma_deg) == pytest.approx(
+        (2 * CAMERA.pos_sigma_m, 2 * CAMERA.pos_sigma_rel, 2 * CAMERA.yaw_sigma_deg)
+    )
+    miss = ("dropout", "dropout_occ", "dropout_far", "fp_rate")
+    assert [getattr(got, k) for k in miss] == pytest.approx([3 * getattr(CAMERA, k) for k in miss])
+    untouched = {f.name for f in dataclasses.fields(CAMERA)} - set(miss)
+    untouched -= {"pos_sigma_m", "pos_sigma_rel", "yaw_sigma_deg"}
+    assert all(getattr(got, k) == getattr(CAMERA, k) for k in untouched)  # size, range, ...
+    with pytest.raises(ValueError, match="noise levels must be >= 0"):
+        with_noise(CAMERA, pose=-1.0)
+    from acoid_jax import config
+
+    sim = config.apply_overrides(config.Config(), ["--sim.detection_noise", "0"]).sim
+    assert of_config(sim).fp_rate == 0.0 and of_config(config.SimConfig()) is CAMERA
+
+
+def test_zero_noise_on_both_axes_is_exact_and_complete():
+    cfg = with_noise(CAMERA, pose=0.0, detection=0.0)
+    sc = scene(
+        (20.0, 2.0, 0.3, CAR, CLS["car"]), (40.0, -5.0, 0.0, (0.25, 0.5, 1.72), CLS["pedestrian"])
+    )
+    table = app.AppearanceTable(app.AppearanceConfig(), seed=0)
+    table.ensure(sc.oid, sc.cls)
+    rng, tr = np.random.default_rng(3), new_tracker()
+    for k in range(20):  # no misses, no ghosts, exact positions and headings, every frame
+        det, tr = sense(sc, EGO, 0, cfg, table, tr, k, rng)
+        assert det.object_id.tolist() == [1, 2]
+        np.testing.assert_allclose(det.pos[:, :2], [[20.0, 2.0], [40.0, -5.0]], atol=1e-5)
+        np.testing.assert_allclose(det.yaw, [0.3, 0.0], atol=1e-6)
 
 
 def test_dropout_and_false_positives():

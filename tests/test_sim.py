@@ -130,6 +130,50 @@ def test_detections_agree_with_ground_truth_in_the_vehicle_frame(run):
     assert checked > 50
 
 
+def _position_errors(path) -> np.ndarray:
+    """Metres between each detection of a moving object and its ground-truth box centre,
+    in the detecting vehicle's frame."""
+    gt = {}
+    for _t, _ns, m in iter_messages(path, {"/ground_truth/objects"}):
+        pose = decode_f32(m["pose"], (len(m["object_id"]), 4))
+        gt[m["step"]] = dict(zip(m["object_id"], pose[:, :2].tolist(), strict=True))
+    err = []
+    for f in iter_frames(path):
+        for v in f.vehicles.values():
+            x, y, _z, yaw = v.pose
+            for oid, p in zip(v.object_id.tolist(), v.pos, strict=True):
+                if oid in gt.get(f.step, {}):  # moving objects (static ones: own channel)
+                    dx, dy = gt[f.step][oid][0] - x, gt[f.step][oid][1] - y
+                    c, s_ = np.cos(yaw), np.sin(yaw)
+                    err.append(np.hypot(c * dx + s_ * dy - p[0], -s_ * dx + c * dy - p[1]))
+    return np.array(err)
+
+
+def test_noise_levels_keep_the_traffic_and_scale_the_detections(run, tmp_path):
+    """sim.pose_noise = 0: the same SUMO traffic, detections at the ground truth (up to
+    the float32 log); the log is named by its levels, the presets' own noise keeps the
+    old name."""
+    from acoid_jax import config, data
+    from acoid_jax.sim.sensor import SENSOR_PRESETS, with_noise
+
+    s, _ = run
+    camera = SENSOR_PRESETS["camera"]
+    exact = run_scenario(TINY, 3.0, 7, str(tmp_path), sensor=with_noise(camera, pose=0.0))
+
+    def poses(path):
+        return {(f.step, k): v.pose for f in iter_frames(path) for k, v in f.vehicles.items()}
+
+    a, b = poses(s["path"]), poses(exact["path"])
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    noisy, clean = _position_errors(s["path"]), _position_errors(exact["path"])
+    assert clean.size > 10 and noisy.size > 10
+    assert clean.max() < 0.01 and np.median(noisy) > 0.1  # sigma 0.1 m + 1 % of the range
+    over = ["--sim.pose_noise", "0", "--sim.detection_noise", "2.5"]
+    cfg = config.apply_overrides(config.Config(), over)
+    assert data.log_path(cfg, 7).name == "normal-1-s7-60s-camera-10hz-pn0-dn2.5.mcap"
+    assert data.log_path(config.Config(), 7).name == "normal-1-s7-60s-camera-10hz.mcap"
+
+
 def test_same_seed_identical_different_seed_differs(run, tmp_path):
     s, _ = run
     again = run_scenario(TINY, 3.0, 7, str(tmp_path / "a"))

@@ -6,6 +6,7 @@ import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 
+from acoid_jax.sim import sensor as sensor_lib
 from acoid_jax.sim.scenarios import SimError
 
 
@@ -60,7 +61,7 @@ def simulate_many(sim_cfg, seeds: list, paths: list, workers: int | None = None)
             out_dir=os.path.dirname(os.fspath(path)) or ".",
             name=os.path.basename(os.fspath(path)).removesuffix(".mcap"),
             equipped=sim_cfg.equipped or None,  # 0 = the scenario's own number
-            sensor=sim_cfg.sensor,
+            sensor=sensor_lib.of_config(sim_cfg),
             hz=sim_cfg.hz,
         )
         for seed, path in zip(seeds, paths, strict=True)

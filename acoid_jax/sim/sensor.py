@@ -86,6 +86,35 @@ SENSOR_PRESETS = {
 }
 
 
+def with_noise(cfg: SensorConfig, pose: float = 1.0, detection: float = 1.0) -> SensorConfig:
+    """The sensor `cfg` with its object-pose noise (position and yaw sigmas) times `pose`
+    and its detection noise (the three miss terms and the false-positive rate) times
+    `detection`; (1, 1) returns `cfg` itself, so the presets' logs are unchanged.
+
+    Levels of the pose-success noise curve (issue 15): 0 is a perfect sensor on that
+    axis. Miss probabilities above 1 simply miss everything they apply to."""
+    if pose < 0 or detection < 0:
+        raise ValueError(f"noise levels must be >= 0, got pose={pose}, detection={detection}")
+    if pose == 1.0 and detection == 1.0:
+        return cfg
+    return dataclasses.replace(
+        cfg,
+        pos_sigma_m=cfg.pos_sigma_m * pose,
+        pos_sigma_rel=cfg.pos_sigma_rel * pose,
+        yaw_sigma_deg=cfg.yaw_sigma_deg * pose,
+        dropout=cfg.dropout * detection,
+        dropout_occ=cfg.dropout_occ * detection,
+        dropout_far=cfg.dropout_far * detection,
+        fp_rate=cfg.fp_rate * detection,
+    )
+
+
+def of_config(sim_cfg) -> SensorConfig:
+    """The sensor of a [sim] config: its preset `sim.sensor` at `sim.pose_noise` /
+    `sim.detection_noise` (`with_noise`)."""
+    return with_noise(SENSOR_PRESETS[sim_cfg.sensor], sim_cfg.pose_noise, sim_cfg.detection_noise)
+
+
 class Scene(NamedTuple):
     """Every object at one time step, global frame (N objects)."""
 
