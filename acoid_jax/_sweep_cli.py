@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acoid_jax import cli, coid_eval, embedding, eval_inputs, pipeline
+from acoid_jax import buckets, cli, coid_eval, embedding, eval_inputs, pipeline
 from acoid_jax import config as config_lib
 from acoid_jax.cli import UserError, enable_compile_cache, entry
 from acoid_jax.metrics import DIRECTIONS
@@ -330,7 +330,12 @@ def load_inputs(args, rest: Sequence[str] = ()) -> dict:
         raise UserError(str(e)) from None
     inp["policies"] = pols
     if "params" in inp:
-        embed = lambda d: embedding.embed_split(inp["params"], inp["model_cfg"], d, args.batch)  # noqa: E731
+        spec = inp["cfg"].train.buckets  # slot capacities: the same embeddings, cheaper
+
+        def embed(d):
+            caps = buckets.parse(spec, int(d.ego.mask.shape[-1]))
+            return embedding.embed_split(inp["params"], inp["model_cfg"], d, args.batch, caps)
+
         inp["pairs"] = embed(inp.pop("data"))
         if inp["val"] is not None:
             inp["val"] = embed(inp["val"])

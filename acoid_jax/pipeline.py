@@ -34,6 +34,7 @@ import numpy as np
 
 from acoid_jax import (
     baselines,
+    buckets,
     coid_eval,
     diagnostics,
     eval_inputs,
@@ -208,7 +209,9 @@ def embed(
     *,
     batch: int = 64,
 ) -> Embedded:
-    """The embeddings of splits `names` of an embedding method (`Embedded`: itself)."""
+    """The embeddings of splits `names` of an embedding method (`Embedded`: itself); ours
+    embeds each split in groups of slot capacity when `cfg.train.buckets` is set (the
+    same embeddings, `embedding.embed_split`)."""
     if isinstance(method, Embedded):
         return method
     out = {}
@@ -216,7 +219,8 @@ def embed(
         if data is None or s not in data:
             continue
         if isinstance(method, Ours):
-            out[s] = embed_split(method.params, method.model, data[s], batch)
+            caps = buckets.parse(cfg.train.buckets, int(data[s].ego.mask.shape[-1]))
+            out[s] = embed_split(method.params, method.model, data[s], batch, caps)
         elif isinstance(method, Reference):
             out[s] = diagnostics.reference_embeddings(data[s], method.kind, cfg.data.features)
         else:

@@ -12,6 +12,9 @@ from acoid_jax import graph as graph_lib
 
 O = 16
 MODEL = config.ModelConfig(in_proj=16, width=16, heads=2, layers=2)
+# one layer where a test compiles many shapes (each capacity is its own program); the
+# two-layer model is kept where padding could leak from one layer into the next
+SMALL = config.ModelConfig(in_proj=8, width=8, heads=1, layers=1)
 
 
 def _padded(d: data.PairData, o: int) -> data.PairData:
@@ -127,22 +130,22 @@ def test_embed_split_with_capacities_matches_the_full_grid(mixed):
 
 
 def test_evaluate_split_with_buckets_matches_the_full_grid(mixed):
-    params = model.init(jax.random.key(2), MODEL, 8)
+    params = model.init(jax.random.key(2), SMALL, 8)
     off = config.TrainConfig(batch=4)
     on = config.TrainConfig(batch=4, buckets="6,10")
-    a = training.evaluate_split(params, mixed, 4, MODEL, off)
-    b = training.evaluate_split(params, mixed, 4, MODEL, on)
+    a = training.evaluate_split(params, mixed, 4, SMALL, off)
+    b = training.evaluate_split(params, mixed, 4, SMALL, on)
     for k in ("loss", "node_acc", "retrieval_auc"):
         assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-6), k
 
 
 def test_gradient_of_a_cut_batch_is_the_full_grid_gradient(mixed):
-    params = model.init(jax.random.key(3), MODEL, 8)
+    params = model.init(jax.random.key(3), SMALL, 8)
     tcfg = config.TrainConfig(batch=4, microbatch=0)
     occ = buckets.pair_occupancy(mixed.pair)
     idx = np.flatnonzero(occ <= 10)[:4]
     pairs = mixed.take(idx).pair
-    grad = jax.jit(lambda p, x: training.batch_gradient(p, x, MODEL, tcfg))
+    grad = jax.jit(lambda p, x: training.batch_gradient(p, x, SMALL, tcfg))
     g_full, out_full = grad(params, pairs)
     g_cut, out_cut = grad(params, buckets.cut_pair(pairs, 10))
     np.testing.assert_allclose(float(out_cut.loss), float(out_full.loss), rtol=1e-5)
@@ -153,14 +156,14 @@ def test_gradient_of_a_cut_batch_is_the_full_grid_gradient(mixed):
 
 def test_bucketed_training_compiles_once_per_capacity(mixed, tmp_path):
     cfg = config.Config(
-        model=MODEL,
-        train=config.TrainConfig(steps=12, batch=4, buckets="6,10", eval_every=6, lr=1e-3),
+        model=SMALL,
+        train=config.TrainConfig(steps=8, batch=4, buckets="6,10", eval_every=8, lr=1e-3),
     )
     res = training.train(cfg, mixed, mixed, tmp_path / "run", quiet=True)
-    assert res.stopped == "done" and res.step == 12
+    assert res.stopped == "done" and res.step == 8
     batch_at, shapes = training.batches(cfg.train, mixed)
     assert shapes == 3
-    caps = {batch_at(s).ego.mask.shape[-1] for s in range(12)}
+    caps = {batch_at(s).ego.mask.shape[-1] for s in range(8)}
     assert caps <= {6, 10, 16} and len(caps) > 1
     # the same data without buckets: one shape, the full grid
     plain_at, one = training.batches(config.TrainConfig(batch=4), mixed)

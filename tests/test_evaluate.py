@@ -183,6 +183,36 @@ def test_sweep_cli_from_checkpoint(setup, tmp_path):
         assert (out / "fig4_heatmap.png").stat().st_size > 0
 
 
+def test_sweep_and_evaluate_with_slot_capacities_give_the_same_numbers(setup, tmp_path):
+    """--train.buckets embeds each capacity group on its cut grid (the test split uses 3..6
+    of 6 slots): the same sweep rows, and the same embeddings for evaluate
+    (`pipeline.embed`), as the full grid."""
+    from acoid_jax import buckets, pipeline
+
+    occ = buckets.pair_occupancy(setup["splits"]["test"].pair)
+    assert len(set(buckets.capacity_of(occ, (4, 5, 6)).tolist())) == 3
+    args = ["--checkpoint", setup["run"], "--data", setup["ds"], *BATCH, "--tau", "0.2"]
+    sweep = ["--budgets", "1:2", "--rounds", "2", "--policy", "ours", "--no-plot"]
+    rows, traces = [], []
+    for extra in ([], ["--train.buckets", "4,5"]):
+        out = tmp_path / f"sw{len(extra)}"
+        assert sweep_mod.main([*args, *sweep, "--out", str(out), *extra]) == 0
+        rows.append(json.loads((out / "sweep.json").read_text())["rows"])
+        traces.append(evaluate.embed_traces(MODEL))
+    assert traces[1] - traces[0] >= 2  # the cut grids (4 and 5 slots) were embedded
+    assert len(rows[0]) == len(rows[1]) > 0
+    key = ("policy", "budget", "rounds", "direction")
+    for a, b in zip(*rows, strict=True):
+        assert [a[k] for k in key] == [b[k] for k in key]
+        assert a["f1"] == pytest.approx(b["f1"], abs=1e-6) and a["bis"] == pytest.approx(b["bis"])
+    ours = pipeline.Ours(setup["params"], MODEL)
+    cut = config.update(CFG, "train", "buckets", "4,5")
+    full, parts = (pipeline.embed(ours, c, setup["splits"], ["test"], batch=8).pairs["test"]
+                   for c in (CFG, cut))  # fmt: skip
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(parts), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+
+
 def test_sweep_cli_trace_from_checkpoint(setup, tmp_path):
     out = tmp_path / "tr"
     args = ["--checkpoint", setup["run"], "--data", setup["ds"], *BATCH, "--out", str(out)]
