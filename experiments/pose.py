@@ -53,7 +53,7 @@ FIELDS = (
     "median_t_err_m", "median_yaw_err_deg", "success_by_rounds", "corr_per_pair",
     "inliers_per_pair", "duplicates_per_pair", "gained_per_pair", "added_per_pair",
     "merged_per_pair", "merged_correct_frac", "merged_err_m", "f1", "bis", "tau", "seconds",
-    "success_by_k",
+    "success_by_k", "success_grid",
 )  # fmt: skip
 SHOWN = (  # (column, header) of the Markdown tables
     ("success_rate", "pose success"),
@@ -87,7 +87,8 @@ def parse(argv):
     p.add_argument(
         "--sweep-k",
         default="",
-        help="also pose success after R rounds at these k per round (e.g. 1,2,8), same τ",
+        help="also pose success at these k per round (e.g. 1,2,8), same τ: after R rounds "
+        "in the tables, after every round in {tag}-heatmap-SCENARIO.png (Fig. 4-style)",
     )
     return C.parse(p, argv)
 
@@ -115,9 +116,50 @@ def row_from_metrics(m: dict, extra: dict) -> dict:
 
 
 def _sweep(grid, ks) -> dict:
-    """{"success_by_k": "k:success;..."} after the last round, grid rows 1.. (`_grid`)."""
-    cells = [f"{k}:{x:.4f}" for k, x in zip(ks, grid.success_rate[1:, -1], strict=True)]
-    return {"success_by_k": ";".join(cells)}
+    """{"success_by_k": "k:success;..." after the last round, "success_grid":
+    "k:round1/round2/...;..." after every round}, grid rows 1.. (`_grid`)."""
+    last = [f"{k}:{x:.4f}" for k, x in zip(ks, grid.success_rate[1:, -1], strict=True)]
+    every = [
+        f"{k}:" + "/".join(f"{x:.4f}" for x in row)
+        for k, row in zip(ks, grid.success_rate[1:], strict=True)
+    ]
+    return {"success_by_k": ";".join(last), "success_grid": ";".join(every)}
+
+
+def success_grid(row) -> dict[int, list[float]]:
+    """{k: [pose success after round 1..R]} of a row's "success_grid" ({} without one)."""
+    cells = [c.split(":") for c in (row.get("success_grid") or "").split(";") if c]
+    return {int(k): [float(x) for x in v.split("/")] for k, v in cells}
+
+
+def write_heatmaps(rows, methods, out: Path, tag: str) -> list[Path]:
+    """Fig. 4-style heat maps of pose success over k per round × rounds (mean over the
+    seeds), one PNG per scenario with a grid, one panel per method: {tag}-heatmap-S.png.
+    [] without matplotlib."""
+    try:
+        from acoid_jax import plots
+
+        plots._pyplot()
+    except ImportError:
+        return []
+    written = []
+    for s in dict.fromkeys(r["scenario"] for r in rows):
+        by_m = {}
+        for m in methods:
+            grids = [success_grid(r) for r in rows if r["scenario"] == s and r["method"] == m]
+            grids = [g for g in grids if g]
+            if grids:
+                by_m[m] = grids
+        if not by_m:
+            continue
+        ks = sorted(set.intersection(*(set(g) for gs in by_m.values() for g in gs)))
+        if not ks:
+            continue
+        mean = np.array([[np.mean([g[k] for g in gs], axis=0) for k in ks] for gs in by_m.values()])
+        path = out / f"{tag}-heatmap-{s}.png"
+        plots.plot_sweep_heatmaps(mean, np.array(ks), list(by_m), path, label="pose success")
+        written.append(path)
+    return written
 
 
 def _grid(budgets, ks) -> np.ndarray:
@@ -288,7 +330,9 @@ def write(out: Path, tag: str, rows, methods, note: str) -> None:
 
     rows = sorted(rows, key=key)
     C.write_csv(out / f"{tag}.csv", rows, list(FIELDS))
-    (out / f"{tag}.md").write_text(markdown(rows, [m for m in METHODS if m in methods], note))
+    shown = [m for m in METHODS if m in methods]
+    (out / f"{tag}.md").write_text(markdown(rows, shown, note))
+    write_heatmaps(rows, shown, out, tag)
 
 
 def main(argv=None) -> int:

@@ -184,12 +184,14 @@ def test_pose_resumes_from_its_csv(tmp_path):
     the Markdown is rebuilt from them, with the targets' table."""
     out = tmp_path / "r"
     out.mkdir()
-    fields = ["scenario", "method", "seed", "success_rate", "no_estimate_rate"]
+    fields = ["scenario", "method", "seed", "success_rate", "no_estimate_rate", "success_grid"]
     with open(out / "pose-quick.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fields)
         w.writeheader()
         for method, succ in (("ours", 0.6), ("random_sharing", 0.2), ("gcn_gm", 0.4)):
-            w.writerow(dict(scenario="normal-1", method=method, seed=0, success_rate=succ))
+            grid = f"1:0.1/0.2/0.3;8:0.2/0.4/{succ}"  # k:after round 1/2/3 (--sweep-k)
+            w.writerow(dict(scenario="normal-1", method=method, seed=0, success_rate=succ,
+                            success_grid=grid))  # fmt: skip
     args = ["--methods", "ours,random_sharing,gcn_gm", "--work", str(tmp_path / "w")]
     printed = run("pose.py", "--quick", *POSE_ARGS, *args, "--out", str(out))
     assert "every row already in pose-quick.csv" in printed
@@ -198,6 +200,8 @@ def test_pose_resumes_from_its_csv(tmp_path):
     assert got == ["ours", "random_sharing", "gcn_gm"]
     md = (out / "pose-quick.md").read_text()
     assert "| normal-1 | 0.6000 | 0.2000 | 3.00 | gcn_gm 0.4000 | yes |" in md
+    if importlib.util.find_spec("matplotlib"):  # Fig. 4-style: k per round x rounds
+        assert (out / "pose-quick-heatmap-normal-1.png").stat().st_size > 0
 
 
 @pytest.mark.slow
