@@ -159,8 +159,10 @@ def fit(
     `data["val"]` where given). A baseline: `baselines.fit` at its defaults (`options`:
     fields of its Config to change), train.batch pairs per step, `steps` (default
     train.steps: the same budget as ours) and `lr` (default train.lr). A finished run
-    of ours with the same config and training data in `out` is loaded, not retrained
-    (`run_folders.finished_ours`; another run there is an error). A baseline that
+    of ours with the same training settings and data in `out` is loaded, not retrained
+    (`run_folders.finished_ours`); an unfinished one is continued, a shorter run of the
+    same settings extended (`run_folders.ours_resume_step`); another run there is
+    trained over. A baseline that
     rejects uncertain queries (BDGM) gets its rejection threshold chosen on `data["val"]`
     where given, jointly with τ at the operating point (`protocol.choose_reject`), unless
     `options` sets it. With `out`, a baseline's training writes and resumes a run folder
@@ -170,9 +172,12 @@ def fit(
             raise ValueError("fit('ours', ...) needs out= (the run folder)")
         cfg = config_lib.update(cfg, "train", "seed", seed)
         params = run_folders.finished_ours(out, cfg, data["train"])
-        if params is None:
+        if params is None:  # an unfinished run of the same settings is continued
             meta = run_folders.data_id(data["train"])
-            res = training.train(cfg, data["train"], data.get("val"), out, quiet=True, meta=meta)
+            resume = run_folders.ours_resume_step(out, cfg, data["train"]) is not None
+            res = training.train(
+                cfg, data["train"], data.get("val"), out, quiet=True, meta=meta, resume=resume
+            )
             params = res.params
         return Ours(params, cfg.model)
     if name not in baselines.BASELINES:

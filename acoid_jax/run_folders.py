@@ -35,30 +35,82 @@ def data_id(train: data_lib.PairData) -> dict:
     }
 
 
-def ours_status(out, cfg: config_lib.Config, train: data_lib.PairData) -> str:
-    """Why the folder `out` does not hold a finished run of ours with config `cfg` on
-    `train`, or "" when it does. A run written before its data was recorded (before
-    2026-12-15 session 8) is identified by its config alone."""
+# [train] settings that do not change what is trained: when to evaluate and checkpoint,
+# the wall-clock guard and the output folder
+BOOKKEEPING = ("eval_every", "checkpoint_every", "max_minutes", "out")
+
+
+def _training_differences(saved: config_lib.Config, cfg: config_lib.Config, *ignore) -> list:
+    """The [model] and [train] settings (but BOOKKEEPING and `ignore`) in which `saved`
+    and `cfg` differ. The other sections do not reach training: its data is identified
+    by `data_id`, not by the settings that built it."""
+    a, b = config_lib.to_dict(saved), config_lib.to_dict(cfg)
+    skip = {("train", k) for k in (*BOOKKEEPING, *ignore)}
+    return [
+        f"{s}.{k}"
+        for s in ("model", "train")
+        for k in b[s]
+        if (s, k) not in skip and a.get(s, {}).get(k) != b[s][k]
+    ]
+
+
+def _read(out):
+    """(the saved config, meta) of `out`'s checkpoint, or the reason there is none."""
     ckpt = Path(out) / stepper.CHECKPOINT
     if not ckpt.is_file():
         return f"no checkpoint in {out}"
     try:
         _, meta = checkpoint.read(ckpt)
-        saved = migrate.config(meta["config"])
+        return migrate.config(meta["config"]), meta
     except (checkpoint.CheckpointError, KeyError, TypeError, ValueError) as err:
         return f"{ckpt} is unreadable: {err}"
-    if saved != cfg:
-        a, b = config_lib.to_dict(saved), config_lib.to_dict(cfg)
-        diff = [f"{s}.{k}" for s in b for k in b[s] if a.get(s, {}).get(k) != b[s][k]]
+
+
+def _other_data(meta: dict, train: data_lib.PairData) -> str:
+    if int(meta.get("feat_dim", -1)) != int(train.ego.feat.shape[-1]):
+        return "was trained on another feature size"
+    want = data_id(train)
+    if any(k in meta and meta[k] != v for k, v in want.items()):
+        return "was trained on other data"
+    return ""
+
+
+def ours_status(out, cfg: config_lib.Config, train: data_lib.PairData) -> str:
+    """Why the folder `out` does not hold a finished run of ours with config `cfg` on
+    `train`, or "" when it does. Compared: the [model] and [train] settings but the
+    bookkeeping ones (`BOOKKEEPING`), and the training data (`data_id`). A run written
+    before its data was recorded (before 2026-12-15 session 8) is identified by its
+    settings alone."""
+    got = _read(out)
+    if isinstance(got, str):
+        return got
+    (saved, meta), ckpt = got, Path(out) / stepper.CHECKPOINT
+    diff = _training_differences(saved, cfg)
+    if diff:
         return f"{ckpt} was trained with another config ({', '.join(diff)} differ)"
     if int(meta.get("step", -1)) < cfg.train.steps:
         return f"{ckpt} stopped at step {meta.get('step')} of {cfg.train.steps}"
-    if int(meta.get("feat_dim", -1)) != int(train.ego.feat.shape[-1]):
-        return f"{ckpt} was trained on another feature size"
-    want = data_id(train)
-    if any(k in meta and meta[k] != v for k, v in want.items()):
-        return f"{ckpt} was trained on other data"
-    return ""
+    why = _other_data(meta, train)
+    return f"{ckpt} {why}" if why else ""
+
+
+def ours_resume_step(out, cfg: config_lib.Config, train: data_lib.PairData) -> int | None:
+    """The step of `out`'s unfinished run of ours that a run of `cfg` on `train` goes on
+    from, else None: the same settings and data as `ours_status` compares, train.steps
+    aside where neither run has a schedule (train.warmup = 0: the learning rate does
+    not depend on the step budget, and a step's batch and dropout depend only on the
+    seed and the step), so a 1,600-step run continued to 4,000 is the 4,000-step run."""
+    got = _read(out)
+    if isinstance(got, str):
+        return None
+    saved, meta = got
+    free = saved.train.warmup == 0 and cfg.train.warmup == 0
+    if _training_differences(saved, cfg, *(("steps",) if free else ())):
+        return None
+    step = int(meta.get("step", -1))
+    if not 0 < step < cfg.train.steps or _other_data(meta, train):
+        return None
+    return step
 
 
 def finished_ours(out, cfg: config_lib.Config, train: data_lib.PairData):

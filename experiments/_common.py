@@ -120,12 +120,16 @@ def preset(args) -> dict:
     return QUICK if args.quick else SIZES
 
 
+CHECKPOINT_EVERY = 400  # bookkeeping only: not part of what makes two runs the same
+
+
 def scenario_config(
     scenario: str, args, *, logs: Path, cache: Path, extra: Sequence[str] = ()
 ) -> config_lib.Config:
     """The Config of one scenario: the preset, the runs (0..n-1 train, n val, n+1 test),
-    the work folders; train.eval_every and train.checkpoint_every = train.steps (one
-    evaluation and one checkpoint, at the end); then --config FILE, the overrides and
+    the work folders; train.eval_every = train.steps (one evaluation, at the end) and a
+    checkpoint every CHECKPOINT_EVERY steps (a long part stopped loses at most that
+    many; `pipeline.fit` continues it); then --config FILE, the overrides and
     the shorthands; then `extra` (the script's own settings)."""
     n = args.train_runs or TRAIN_RUNS[bool(args.quick)]
     base = [f"--{k}={v}" for k, v in preset(args).items()]
@@ -138,7 +142,8 @@ def scenario_config(
         return config_lib.resolve(args.config, list(args.overrides), c)
 
     steps = str(max(user(cfg).train.steps, 1))
-    once = ["--train.eval_every", steps, "--train.checkpoint_every", steps]
+    every = str(min(int(steps), CHECKPOINT_EVERY))
+    once = ["--train.eval_every", steps, "--train.checkpoint_every", every]
     cfg = user(config_lib.apply_overrides(cfg, once))
     return config_lib.apply_overrides(cfg, list(extra))
 

@@ -6,6 +6,7 @@
     python experiments/table1.py --data normal-2=data/cache/normal-2-<hash> \\
         --scenarios normal-2 --seeds 1 --steps 1600 --baseline-steps 1600 --batch 32
     python experiments/table1.py --merge        # the table of every finished part
+    python experiments/table1.py --tag table1-long --extend table1-scale --steps 4000 ...
 
 For every scenario: simulate (or reuse) the runs, build the dataset, train our model and
 each baseline per training seed, choose every threshold on the validation run, score the
@@ -53,6 +54,13 @@ def parse(argv):
         "--merge", action="store_true", help="only merge the finished parts into the table"
     )
     p.add_argument("--fresh", action="store_true", help="redo parts already finished")
+    p.add_argument(
+        "--extend",
+        default=None,
+        help="ours' run folders of another tag to go on from (copied where this tag has "
+        "none): a shorter run of the same settings is continued to --steps, e.g. "
+        "Table I's 1,600-step models to a plateau budget (`run_folders.ours_resume_step`)",
+    )
     p.add_argument(
         "--rescore",
         action="store_true",
@@ -126,6 +134,10 @@ def run_part(scen, what, seed, cfg, splits, methods, args, work, tag) -> list[di
     if what == "ours":
         pol = [m for m in ("ours", "ours_ne") if m in methods]
         run = work / "runs" / tag / f"{scen}-s{seed}"
+        src = work / "runs" / args.extend / run.name if args.extend else None
+        if src is not None and (src / "checkpoint.npz").is_file() and not run.exists():
+            shutil.copytree(src, run)  # a copy: the other tag's run stays as it was
+            print(f"    {run.name}: going on from {src}")
         got = C.ours_rows(cfg, splits, run, seed, policies=pol, references=False)
         return [{**head, "method": m, **r} for m, r in got.items()]
     run = work / "runs" / tag / f"{scen}-{what}-s{seed}"  # resumable, reusable (Fig. 4)

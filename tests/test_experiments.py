@@ -283,7 +283,8 @@ def _common():
 
 def test_sizes_are_config_values(tmp_path):
     """The presets, --config FILE, --section.key and the shorthands make one Config;
-    eval/checkpoint every train.steps unless set; the runs from --train-runs."""
+    evaluation every train.steps unless set, a checkpoint every CHECKPOINT_EVERY at most;
+    the runs from --train-runs."""
     C = _common()
     toml = tmp_path / "c.toml"
     toml.write_text("[model]\nheads = 2\nwidth = 8\n[train]\nsteps = 7\n")
@@ -301,7 +302,8 @@ def test_sizes_are_config_values(tmp_path):
     more = C.parse(C.experiment_parser("x"), ["--train-runs", "3", "--train.eval_every=4"])
     cfg = C.scenario_config("crowd", more, logs=tmp_path, cache=tmp_path)
     assert cfg.data.train_seeds == (0, 1, 2) and cfg.data.test_seeds == (4,)
-    assert cfg.train.eval_every == 4 and cfg.train.checkpoint_every == C.SIZES["train.steps"]
+    assert cfg.train.eval_every == 4
+    assert cfg.train.checkpoint_every == min(C.SIZES["train.steps"], C.CHECKPOINT_EVERY)
     assert cfg.model.width == C.SIZES["model.width"]
     bad = C.parse(C.experiment_parser("x"), ["--model.nope", "1"])
     with pytest.raises(config.ConfigError, match="nope"):

@@ -220,10 +220,27 @@ def test_a_finished_run_of_ours_is_loaded_and_another_retrained(setup, tmp_path)
     )
     assert "other data" in run_folders.ours_status(out, seeded, other)
     assert "train.seed differ" in run_folders.ours_status(out, cfg, splits["train"])
-    longer = config.update(seeded, "train", "steps", 3)
-    assert "train.steps" in run_folders.ours_status(out, longer, splits["train"])
-    pipeline.fit("ours", longer, splits, seed=1, out=out)  # another run: trained again
-    assert len((out / "metrics.jsonl").read_text().splitlines()) == 3
+    lr = config.update(seeded, "train", "lr", 0.5)
+    assert "train.lr differ" in run_folders.ours_status(out, lr, splits["train"])
+    assert run_folders.ours_resume_step(out, lr, splits["train"]) is None
+    # bookkeeping (when to evaluate / checkpoint) is not another run
+    quiet = config.apply_overrides(seeded, ["--train.eval_every", "7", "--train.out", "x"])
+    assert run_folders.ours_status(out, quiet, splits["train"]) == ""
+    longer = config.update(seeded, "train", "steps", 4)
+    assert "train.steps differ" in run_folders.ours_status(out, longer, splits["train"])
+    assert run_folders.ours_resume_step(out, longer, splits["train"]) == 2
+    assert run_folders.ours_resume_step(out, longer, other) is None  # other data
+    extended = pipeline.fit("ours", longer, splits, seed=1, out=out)  # continued from 2
+    assert lines == (out / "metrics.jsonl").read_text().splitlines()[:2]
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 4
+    fresh = pipeline.fit("ours", longer, splits, seed=1, out=tmp_path / "fresh")
+    for a, b in zip(jax.tree.leaves(extended.params), jax.tree.leaves(fresh.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    # with a schedule the step budget shapes the learning rate: not continued
+    sched = config.apply_overrides(longer, ["--train.warmup", "1"])
+    assert run_folders.ours_resume_step(out, sched, splits["train"]) is None
+    pipeline.fit("ours", lr, splits, seed=1, out=out)  # another run: trained over
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
 
 
 def test_fit_takes_baseline_options_and_chooses_bdgm_rejection_on_val(setup):
