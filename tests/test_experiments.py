@@ -391,3 +391,27 @@ def test_table1_parts_resume_and_merge(tmp_path, monkeypatch):
     # ours 0.5, 0.512 vs gcn_gm 0.3, 0.31: diff 0.201, se^2 = (0.012^2 + 0.01^2) / 2 / 2
     t = 0.201 / ((0.012**2 / 2 + 0.01**2 / 2) / 2) ** 0.5
     assert f"| normal-1 | gcn_gm | 2 / 2 | +0.2010 | {t:.2f} |" in md
+
+
+def test_table1_extend_goes_on_from_a_copy_of_the_other_tags_run(tmp_path, monkeypatch):
+    """--extend TAG: ours' part starts from a copy of TAG's run folder (which stays as it
+    was) where this tag has none, and this tag's own folder, once there, is kept."""
+    T = _table1(monkeypatch)
+    work = tmp_path / "w"
+    src = work / "runs" / "short" / "normal-1-s1"
+    src.mkdir(parents=True)
+    (src / "checkpoint.npz").write_bytes(b"1600 steps")
+    (src / "metrics.jsonl").write_text('{"step": 1}\n')
+    seen = []
+    monkeypatch.setattr(T.C, "ours_rows", lambda cfg, s, run, seed, **kw: seen.append(run) or {})
+    args = T.parse(["--extend", "short", "--work", str(work)])
+    T.run_part("normal-1", "ours", 1, None, {}, ["ours"], args, work, "long")
+    dst = work / "runs" / "long" / "normal-1-s1"
+    assert seen == [dst] and (dst / "checkpoint.npz").read_bytes() == b"1600 steps"
+    assert (dst / "metrics.jsonl").read_text() == '{"step": 1}\n'
+    (dst / "checkpoint.npz").write_bytes(b"4000 steps")  # what pipeline.fit would leave
+    T.run_part("normal-1", "ours", 1, None, {}, ["ours"], args, work, "long")
+    assert (dst / "checkpoint.npz").read_bytes() == b"4000 steps"
+    assert (src / "checkpoint.npz").read_bytes() == b"1600 steps"
+    T.run_part("normal-1", "ours", 2, None, {}, ["ours"], args, work, "long")  # none to copy
+    assert seen[-1] == work / "runs" / "long" / "normal-1-s2" and not seen[-1].exists()
