@@ -124,7 +124,10 @@ def finished_ours(out, cfg: config_lib.Config, train: data_lib.PairData):
 def baseline(out, name: str, bcfg, data, how: dict) -> tuple[stepper.Run, bool]:
     """(the run folder `out` of a baseline's training, whether to resume it): a folder
     holding a checkpoint of the same baseline, settings, training data and seed resumes
-    (a finished one is loaded, nothing trained); of another run, it is an error."""
+    (a finished one is loaded, nothing trained), and so does a shorter run of them (the
+    baselines' Adam has a constant learning rate and a step's batch and keys depend only
+    on the seed and the step: 1,600 steps continued to 6,400 are the 6,400-step run); of
+    another run, it is an error. Checkpoints every quarter of the run, 400 steps at most."""
     train = data["train"]
     meta = {
         "baseline": name,
@@ -138,10 +141,12 @@ def baseline(out, name: str, bcfg, data, how: dict) -> tuple[stepper.Run, bool]:
     if resume:
         saved = {k: v for k, v in checkpoint.read(ckpt)[1].items() if k != "step"}
         saved.setdefault("train_sample", meta["train_sample"])  # folders of 2026-12-15 08:00
-        if saved != meta:
-            diff = sorted(k for k in meta.keys() | saved.keys() if meta.get(k) != saved.get(k))
+        diff = sorted(k for k in meta.keys() | saved.keys() if meta.get(k) != saved.get(k))
+        if diff == ["steps"] and int(saved["steps"]) < int(meta["steps"]):
+            diff = []  # a shorter run of the same settings: continued
+        if diff:
             raise ValueError(
                 f"{ckpt} holds another run ({', '.join(diff)} differ); use another out"
             )
-    every = max(int(how["steps"]) // 4, 1)
+    every = max(min(int(how["steps"]) // 4, 400), 1)
     return stepper.Run(out, lambda step: meta | {"step": step}, every), resume

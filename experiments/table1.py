@@ -57,9 +57,9 @@ def parse(argv):
     p.add_argument(
         "--extend",
         default=None,
-        help="ours' run folders of another tag to go on from (copied where this tag has "
-        "none): a shorter run of the same settings is continued to --steps, e.g. "
-        "Table I's 1,600-step models to a plateau budget (`run_folders.ours_resume_step`)",
+        help="the run folders of another tag to go on from (copied where this tag has "
+        "none): a shorter run of the same settings is continued to --steps (ours) or "
+        "--baseline-steps, e.g. Table I's 1,600-step models to a plateau budget",
     )
     p.add_argument(
         "--rescore",
@@ -122,6 +122,16 @@ def plan(scenarios, methods, seeds) -> list[tuple[str, str, int | None]]:
     return out
 
 
+def _extend(run: Path, work: Path, args) -> None:
+    """With --extend TAG: a copy of TAG's run folder of the same name where `run` is
+    absent (the other tag's run stays as it was); training then goes on from it
+    (`pipeline.fit`: the same settings, a shorter budget)."""
+    src = work / "runs" / args.extend / run.name if args.extend else None
+    if src is not None and (src / "checkpoint.npz").is_file() and not run.exists():
+        shutil.copytree(src, run)
+        print(f"    {run.name}: going on from {src}")
+
+
 def run_part(scen, what, seed, cfg, splits, methods, args, work, tag) -> list[dict]:
     head = {"scenario": scen, "seed": -1 if seed is None else seed}
     if what == "floor":  # on the test logs the dataset was built from
@@ -134,15 +144,13 @@ def run_part(scen, what, seed, cfg, splits, methods, args, work, tag) -> list[di
     if what == "ours":
         pol = [m for m in ("ours", "ours_ne") if m in methods]
         run = work / "runs" / tag / f"{scen}-s{seed}"
-        src = work / "runs" / args.extend / run.name if args.extend else None
-        if src is not None and (src / "checkpoint.npz").is_file() and not run.exists():
-            shutil.copytree(src, run)  # a copy: the other tag's run stays as it was
-            print(f"    {run.name}: going on from {src}")
+        _extend(run, work, args)
         got = C.ours_rows(cfg, splits, run, seed, policies=pol, references=False)
         return [{**head, "method": m, **r} for m, r in got.items()]
     run = work / "runs" / tag / f"{scen}-{what}-s{seed}"  # resumable, reusable (Fig. 4)
     if args.fresh and run.exists():
         shutil.rmtree(run)  # --fresh retrains, as it retrains ours
+    _extend(run, work, args)
     return [{**head, "method": what, **C.baseline_row(what, cfg, splits, seed, args, out=run)}]
 
 

@@ -189,16 +189,24 @@ def test_a_baseline_run_folder_is_reused_resumed_or_refused(setup, tmp_path):
     assert (out / "metrics.jsonl").read_text().splitlines() == lines
     for a, b in zip(jax.tree.leaves(first.params), jax.tree.leaves(again.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # the batch order depends on the step count and the seed: another run, refused
+    # fewer steps than the folder holds: another run, refused
     with pytest.raises(ValueError, match=r"holds another run \(steps differ\)"):
-        pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=5, out=out)
+        pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=2, out=out)
+    # more: continued (a step's batch is a prefix of the same seeded order, constant lr),
+    # the same parameters as a run of 5 steps from the start
+    longer = pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=5, out=out)
+    assert (out / "metrics.jsonl").read_text().splitlines()[:3] == lines
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 5
+    fresh = pipeline.fit("gcn_gm", CFG, splits, seed=1, steps=5, out=tmp_path / "fresh")
+    for a, b in zip(jax.tree.leaves(longer.params), jax.tree.leaves(fresh.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match=r"\(seed differ\)"):
-        pipeline.fit("gcn_gm", CFG, splits, seed=2, steps=3, out=out)
+        pipeline.fit("gcn_gm", CFG, splits, seed=2, steps=5, out=out)
     other = splits["train"]._replace(
         ego=splits["train"].ego._replace(feat=splits["train"].ego.feat + 1)
     )
     with pytest.raises(ValueError, match=r"\(train_sample differ\)"):  # same runs and steps
-        pipeline.fit("gcn_gm", CFG, splits | {"train": other}, seed=1, steps=3, out=out)
+        pipeline.fit("gcn_gm", CFG, splits | {"train": other}, seed=1, steps=5, out=out)
 
 
 def test_a_finished_run_of_ours_is_loaded_and_another_retrained(setup, tmp_path):
