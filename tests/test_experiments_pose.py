@@ -84,6 +84,7 @@ def test_pose_noise_smoke(tmp_path):
     assert noisy == [f"{test}-dn0.mcap", f"{test}-pn0.mcap"]  # level 1: the test run itself
     md = (tmp_path / "r" / "pose_noise-quick.md").read_text()
     assert "## normal-1: pose noise" in md and "| ours / random |" in md
-    assert (tmp_path / "r" / "pose_noise-quick.png").stat().st_size > 0
+    if importlib.util.find_spec("matplotlib"):  # the plot extra
+        assert (tmp_path / "r" / "pose_noise-quick.png").stat().st_size > 0
     printed = run("pose_noise.py", "--quick", *args)
     assert "simulating" not in printed and rows(tmp_path / "r" / "pose_noise-quick.csv") == got
