@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acoid_jax import buckets, cli, coid_eval, embedding, eval_inputs, pipeline
+from acoid_jax import cli, coid_eval, embedding, eval_inputs, pipeline
 from acoid_jax import config as config_lib
 from acoid_jax.cli import UserError, enable_compile_cache, entry
 from acoid_jax.metrics import DIRECTIONS
@@ -330,10 +330,10 @@ def load_inputs(args, rest: Sequence[str] = ()) -> dict:
         raise UserError(str(e)) from None
     inp["policies"] = pols
     if "params" in inp:
-        spec = inp["cfg"].train.buckets  # slot capacities: the same embeddings, cheaper
+        from acoid_jax.training import capacities  # slot capacities: same embeddings, cheaper
 
         def embed(d):
-            caps = buckets.parse(spec, int(d.ego.mask.shape[-1]))
+            caps = capacities(inp["cfg"].train, d)
             return embedding.embed_split(inp["params"], inp["model_cfg"], d, args.batch, caps)
 
         inp["pairs"] = embed(inp.pop("data"))

@@ -34,7 +34,6 @@ import numpy as np
 
 from acoid_jax import (
     baselines,
-    buckets,
     coid_eval,
     diagnostics,
     eval_inputs,
@@ -224,7 +223,7 @@ def embed(
         if data is None or s not in data:
             continue
         if isinstance(method, Ours):
-            caps = buckets.parse(cfg.train.buckets, int(data[s].ego.mask.shape[-1]))
+            caps = training.capacities(cfg.train, data[s])
             out[s] = embed_split(method.params, method.model, data[s], batch, caps)
         elif isinstance(method, Reference):
             out[s] = diagnostics.reference_embeddings(data[s], method.kind, cfg.data.features)
