@@ -2,6 +2,7 @@
 DataError, training through the mapped split is bitwise the same."""
 
 import json
+import warnings
 
 import jax
 import numpy as np
@@ -71,15 +72,21 @@ def test_old_compressed_cache_loads_and_uncompresses_with_the_same_manifest(syn,
         d = data.load_split(tmp_path / f"{split}.npz", mmap=False)
         old_save_split(tmp_path / f"{split}.npz", d)
     assert not npzmap.is_stored(tmp_path / "train.npz")
-    old = data.load_split(tmp_path / "train.npz")
+    with pytest.warns(data.CompressedSplitWarning, match="read into RAM.*--uncompress"):
+        old = data.load_split(tmp_path / "train.npz")
     assert not any(isinstance(a, np.memmap) for a in _fields(old))  # read into RAM
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", data.CompressedSplitWarning)
+        data.load_split(tmp_path / "train.npz", mmap=False)  # asked for RAM: no warning
     assert_same(old, syn)
     text = (tmp_path / "manifest.json").read_text()
     said = []
     assert dataset.uncompress(tmp_path, log=said.append) == ["train", "val"] and len(said) == 2
     assert (tmp_path / "manifest.json").read_text() == text  # key and manifest hash kept
     assert data.manifest_hash(data.read_manifest(tmp_path)) == data.manifest_hash(manifest)
-    new = data.load_split(tmp_path / "train.npz")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", data.CompressedSplitWarning)
+        new = data.load_split(tmp_path / "train.npz")
     assert isinstance(new.ego.feat, np.memmap)
     assert_same(new, syn)
     assert dataset.uncompress(tmp_path) == []  # nothing left to do
