@@ -368,6 +368,7 @@ def check_split(t: Tally, root, blob: bytes, ref: str, what: str) -> None:
     path.unlink()
 
 
+@pytest.mark.filterwarnings("ignore::acoid_jax.data.CompressedSplitWarning")
 @pytest.mark.parametrize("fmt", ["stored", "compressed"])
 def test_dataset_splits(fmt, tmp_path, capsys, record_property):
     """Cuts at every member boundary and at random, bit flips, overwrites, junk: every
