@@ -18,6 +18,9 @@ Two diagnostics that need no budget and no threshold:
 * covisibility retrieval AUC: how well cos(m_i, z') ranks a vehicle's covisible nodes
   (those the other one also sees) above the rest -- the graph term the sender ranks by
   (Eq. 11). Pooled over both directions and every pair; ties count one half.
+  `retrieval_ceilings` scores the same nodes against other queries (the mean of the
+  other side's nodes, the mean of its covisible ones, the best single node) to tell
+  whether a low AUC is the graph embedding's or the node embeddings'.
 
 Host-side NumPy over whole splits, except the per-pair accuracy (vmapped).
 """
@@ -140,6 +143,65 @@ def retrieval_auc(pairs: PairEmbeddings) -> float:
         scores.append(s[mask])
         labels.append((cov & (obj >= 0))[mask])
     return auc(np.concatenate(scores), np.concatenate(labels))
+
+
+def _sides(pairs: PairEmbeddings):
+    """Per direction (own side, other side): NumPy (m, mask, covisible [P, O]) of the
+    scored side and (m, mask, covisible, z) of the other; covisible = a valid slot whose
+    object the other side also holds in a valid slot."""
+    for own, other in ((pairs.col, pairs.ego), (pairs.ego, pairs.col)):
+        m, mask, obj = (np.asarray(a) for a in (own.m, own.mask, own.obj))
+        om, omask, oobj = (np.asarray(a) for a in (other.m, other.mask, other.obj))
+        same = (obj[:, :, None] == oobj[:, None, :]) & (obj[:, :, None] >= 0)
+        same &= mask[:, :, None] & omask[:, None, :]  # [P, O_own, O_other]
+        yield (m, mask, same.any(2)), (om, omask, same.any(1), np.asarray(other.z))
+
+
+def _pooled_auc(pairs: PairEmbeddings, score) -> float:
+    """AUC of `score(own, other) -> [P, O]` for "covisible", pooled over both directions
+    and every valid node, as `retrieval_auc`."""
+    scores, labels = [], []
+    for own, other in _sides(pairs):
+        _, mask, covisible = own
+        scores.append(score(own, other)[mask])
+        labels.append(covisible[mask])
+    return auc(np.concatenate(scores), np.concatenate(labels))
+
+
+def _query_score(kind: str):
+    def score(own, other):
+        m, (om, omask, ocov, z) = own[0], other
+        if kind == "any_node":
+            sim = np.einsum("pod,pqd->poq", m, om)
+            return np.where(omask[:, None, :], sim, -np.inf).max(-1)
+        pick = {"mean": omask, "oracle": ocov}.get(kind)
+        q = z if pick is None else _unit((om * pick[..., None]).sum(1))
+        return np.einsum("pod,pd->po", m, q)
+
+    return score
+
+
+RETRIEVAL_QUERIES = ("z", "mean", "oracle", "any_node")
+
+
+def covisible_share(pairs: PairEmbeddings) -> float:
+    """Share of the valid nodes of both sides that are covisible (the AUC's positives)."""
+    labels = [covisible[mask] for (_, mask, covisible), _ in _sides(pairs)]
+    return float(np.concatenate(labels).mean())
+
+
+def retrieval_ceilings(pairs: PairEmbeddings) -> dict[str, float]:
+    """Covisibility retrieval AUC of the same node embeddings m under other queries than
+    the other side's graph embedding z', to tell where the AUC is lost:
+
+    * "z": cos(m_i, z'), the protocol's score (= `retrieval_auc`);
+    * "mean": against the normalised mean of the other side's valid m' (a learning-free z');
+    * "oracle": against the normalised mean of the other side's *covisible* m' (one
+      vector that knows the answer);
+    * "any_node": max_j cos(m_i, m'_j) over the other side's valid nodes (no single
+      vector: what the node embeddings themselves hold).
+    """
+    return {k: _pooled_auc(pairs, _query_score(k)) for k in RETRIEVAL_QUERIES}
 
 
 def diagnose(pairs: PairEmbeddings) -> dict[str, float]:

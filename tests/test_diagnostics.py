@@ -130,3 +130,98 @@ def test_plateau_step_is_the_first_evaluation_no_later_one_beats():
     assert diagnostics.plateau_step(rows) == 600
     with pytest.raises(ValueError, match="no evaluated rows"):
         diagnostics.plateau_step([{"step": 1, "loss": 0.0}])
+
+
+def _loop_ceilings(pairs):
+    """retrieval_ceilings by a plain loop over pairs and nodes."""
+    out = {}
+    for kind in diagnostics.RETRIEVAL_QUERIES:
+        scores, labels = [], []
+        for own, other in ((pairs.col, pairs.ego), (pairs.ego, pairs.col)):
+            for p in range(own.m.shape[0]):
+                valid = [j for j in range(other.m.shape[1]) if other.mask[p, j]]
+                mine = [own.obj[p, i] for i in range(own.m.shape[1]) if own.mask[p, i]]
+                cov = [j for j in valid if other.obj[p, j] >= 0 and other.obj[p, j] in mine]
+                for i in range(own.m.shape[1]):
+                    if not own.mask[p, i]:
+                        continue
+                    m = np.asarray(own.m[p, i], np.float64)
+                    if kind == "z":
+                        s = m @ other.z[p]
+                    elif kind == "any_node":
+                        s = max(m @ other.m[p, j] for j in valid)
+                    else:
+                        pick = valid if kind == "mean" else cov
+                        q = np.zeros(len(m))
+                        for j in pick:
+                            q += other.m[p, j]
+                        s = m @ (q / max(np.linalg.norm(q), 1e-12))
+                    hit = own.obj[p, i] >= 0 and own.obj[p, i] in [other.obj[p, j] for j in valid]
+                    scores.append(s)
+                    labels.append(hit)
+        out[kind] = diagnostics.auc(np.array(scores), np.array(labels))
+    return out
+
+
+def test_retrieval_ceilings_match_a_loop_and_know_the_easy_answers():
+    rng = np.random.default_rng(4)
+    p, o, d = 3, 5, 4
+
+    def side():
+        m = rng.normal(size=(p, o, d)).astype(np.float32)
+        m /= np.linalg.norm(m, axis=-1, keepdims=True)
+        mask = rng.random((p, o)) < 0.8
+        obj = np.where(mask, rng.integers(0, 7, (p, o)), -1).astype(np.int32)
+        z = rng.normal(size=(p, d)).astype(np.float32)
+        return Embeddings(m, mask, z / np.linalg.norm(z, axis=-1, keepdims=True), obj)
+
+    pairs = PairEmbeddings(side(), side())
+    got, want = diagnostics.retrieval_ceilings(pairs), _loop_ceilings(pairs)
+    assert got.keys() == want.keys()
+    for k in got:
+        assert got[k] == pytest.approx(want[k], abs=1e-6), k
+    assert got["z"] == pytest.approx(diagnostics.retrieval_auc(pairs))
+    # one-hot embeddings of the object ids: a node's best match on the other side is
+    # itself exactly when it is covisible, so "any_node" and "oracle" are perfect
+    eye = np.eye(8, dtype=np.float32)
+    ego = Embeddings(eye[[[0, 1, 2, 5]]], np.array([[1, 1, 1, 0]], bool),
+                     eye[[3]], np.array([[0, 1, 2, -1]], np.int32))  # fmt: skip
+    col = Embeddings(eye[[[1, 2, 3, 4]]], np.ones((1, 4), bool), eye[[0]],
+                     np.array([[1, 2, 3, 4]], np.int32))  # fmt: skip
+    easy = diagnostics.retrieval_ceilings(PairEmbeddings(ego, col))
+    assert easy["any_node"] == 1.0 and easy["oracle"] == 1.0
+    assert easy["z"] < 1.0  # z' points at an object the other side does not see
+
+
+def test_auc_ceiling_script_scores_a_finished_run(tmp_path):
+    """experiments/auc_ceiling.py loads a finished run and a dataset's split and writes
+    one row per seed (its "z" column is the run's own retrieval AUC) and the reference's."""
+    from _scripts import rows, run
+
+    from acoid_jax import eval_inputs
+    from acoid_jax.embedding import embed_split
+
+    kw = dict(window=3, slots=6, feat_dim=8, noise=0.3)
+    splits = {"train": data.synthetic_pairs(64, seed=0, **kw)}
+    splits["test"] = data.synthetic_pairs(24, seed=1, **kw)
+    data.write_dataset(tmp_path / "ds", splits, C.DataConfig(window=3), "syn")
+    cfg = C.apply_overrides(
+        C.Config(),
+        ["--model.in_proj", "8", "--model.width", "8", "--model.heads", "2"]
+        + ["--model.layers", "1", "--train.batch", "8", "--train.steps", "3"]
+        + ["--train.checkpoint_every", "3", "--train.eval_every", "1000"]
+        + ["--data.features", "appearance"],
+    )
+    folder = tmp_path / "w" / "runs" / "tag" / "normal-1-s4"
+    train.train(cfg, splits["train"], None, folder, quiet=True)
+    out = tmp_path / "r"
+    run("auc_ceiling.py", "--data", f"normal-1={tmp_path / 'ds'}", "--runs", "tag",
+        "--work", str(tmp_path / "w"), "--out", str(out), "--scenarios", "normal-1",
+        "--seeds", "4", "--tag", "t")  # fmt: skip
+    got = rows(out / "t.csv")
+    assert [(r["model"], r["seed"]) for r in got] == [("ref_appearance_mean", ""), ("ours", "4")]
+    params, saved, _ = eval_inputs.load_checkpoint(folder)
+    want = diagnostics.retrieval_ceilings(embed_split(params, saved.model, splits["test"]))
+    for k in diagnostics.RETRIEVAL_QUERIES:
+        assert float(got[1][f"auc_{k}"]) == pytest.approx(want[k], abs=1e-6)
+    assert "best single node" in (out / "t.md").read_text()
