@@ -23,7 +23,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -40,6 +39,7 @@ from acoid_jax.log_pairs import (  # noqa: F401 (the features: re-exported)
     num_classes,
     pairs_from_log,
 )
+from acoid_jax.npzmap import InRamWarning as CompressedSplitWarning  # noqa: F401
 
 
 class DataError(Exception):
@@ -125,9 +125,8 @@ def load_split(path: str | Path, *, mmap: bool = True, verify: bool = True) -> P
 
     mmap: the arrays of an uncompressed split (every split written since 2026-12) are
     read-only memory maps, so `take` reads only a batch's rows; a compressed split's
-    are read into RAM, as with mmap=False (np.load, everything in RAM), with a
-    CompressedSplitWarning that names the command that rewrites them. The values are
-    the same either way. verify: check the mapped arrays' CRC-32 once while loading
+    are read into RAM, with a CompressedSplitWarning naming the command that maps them.
+    The values are the same either way. verify: check the mapped arrays' CRC-32 once while loading
     (a streamed read of the file, as np.load does), so damage is a DataError here.
     """
     path = Path(path)
@@ -143,26 +142,10 @@ def load_split(path: str | Path, *, mmap: bool = True, verify: bool = True) -> P
     except Exception as err:  # zipfile, zlib, KeyError, ValueError: all mean corrupt
         raise DataError(f"dataset file {path} is corrupt or incomplete: {err}") from None
     _check_shapes(data, path)
-    if mmap and not isinstance(data.ego.feat, np.memmap):
-        _warn_compressed(path, data)
+    if mmap and not isinstance(data.ego.feat, np.memmap):  # every job holds it all in RAM
+        fix = f"python -m acoid_jax.dataset --uncompress {path.parent}"
+        npzmap.warn_in_ram(path, sum(a.nbytes for a in (*data.ego, *data.collab)), fix)
     return data
-
-
-class CompressedSplitWarning(UserWarning):
-    """A split of an old cache (compressed): it was read into RAM, not memory-mapped."""
-
-
-def _warn_compressed(path: Path, d: PairData) -> None:
-    # Every job that loads an old cache holds the whole split in RAM: on the 2-core
-    # experiment machine that ran five jobs out of memory (crowd: 6.6 GB a job).
-    size = sum(a.nbytes for a in (*d.ego, *d.collab)) / 1e6
-    warnings.warn(
-        f"dataset split {path} is compressed (a cache built before 2026-12-15), so it was "
-        f"read into RAM ({size:.0f} MB); rewrite it once to memory-map it: "
-        f"python -m acoid_jax.dataset --uncompress {path.parent}",
-        CompressedSplitWarning,
-        stacklevel=3,
-    )
 
 
 def _pair_data(z) -> PairData:

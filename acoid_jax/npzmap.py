@@ -21,6 +21,9 @@ The file stays an ordinary .npz: ``np.load`` reads it as before.
 * :func:`copy_stored` -- rewrite an archive with every member stored, streaming
   (memory bounded by the chunk, CRCs checked while reading).
 
+* :func:`warn_in_ram` -- an :class:`InRamWarning` for an archive that was read into RAM,
+  naming the command that makes it mappable (the caller knows which).
+
 Every problem raises :class:`NpzError` (a ValueError); callers add the file's role.
 """
 
@@ -32,6 +35,7 @@ import os
 import shutil
 import struct
 import time
+import warnings
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -47,6 +51,21 @@ _LOCAL = b"PK\x03\x04"  # signature of a zip local file header (30 bytes)
 
 class NpzError(ValueError):
     """An archive that is not a readable .npz of plain arrays."""
+
+
+class InRamWarning(UserWarning):
+    """An archive with compressed members: read into RAM, not memory-mapped."""
+
+
+def warn_in_ram(path, nbytes: int, fix: str) -> None:
+    """Warn that the archive at `path` was read into RAM (`nbytes` of arrays); `fix`: the
+    command that rewrites it mappable. The caller's caller is named as the place."""
+    warnings.warn(
+        f"{path} is compressed (a cache built before 2026-12-15), so it was read into RAM "
+        f"({nbytes / 1e6:.0f} MB); rewrite it once to memory-map it: {fix}",
+        InRamWarning,
+        stacklevel=3,
+    )
 
 
 def write(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
