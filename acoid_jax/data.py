@@ -126,8 +126,8 @@ def load_split(path: str | Path, *, mmap: bool = True, verify: bool = True) -> P
     mmap: the arrays of an uncompressed split (every split written since 2026-12) are
     read-only memory maps, so `take` reads only a batch's rows; a compressed split's
     are read into RAM, with a CompressedSplitWarning naming the command that maps them.
-    The values are the same either way. verify: check the mapped arrays' CRC-32 once while loading
-    (a streamed read of the file, as np.load does), so damage is a DataError here.
+    The values are the same either way. verify: check the mapped arrays' CRC-32 once
+    while loading (a streamed read, as np.load does), so damage is a DataError here.
     """
     path = Path(path)
     if not path.is_file():

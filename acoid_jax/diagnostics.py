@@ -134,15 +134,7 @@ def auc(scores: np.ndarray, labels: np.ndarray) -> float:
 def retrieval_auc(pairs: PairEmbeddings) -> float:
     """AUC of cos(m_i, z') for "node i is covisible" over every valid node of both sides
     (each side's nodes scored against the other side's z)."""
-    scores, labels = [], []
-    for own, other in ((pairs.col, pairs.ego), (pairs.ego, pairs.col)):
-        m, mask, obj = (np.asarray(a) for a in (own.m, own.mask, own.obj))
-        z, other_obj = np.asarray(other.z), np.asarray(other.obj)
-        s = np.einsum("pod,pd->po", m, z)
-        cov = ((obj[:, :, None] == other_obj[:, None, :]) & (other_obj[:, None, :] >= 0)).any(-1)
-        scores.append(s[mask])
-        labels.append((cov & (obj >= 0))[mask])
-    return auc(np.concatenate(scores), np.concatenate(labels))
+    return _pooled_auc(pairs, _query_score("z"))
 
 
 def _sides(pairs: PairEmbeddings):
