@@ -32,8 +32,10 @@ from acoid_jax import cli, pipeline
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
 from acoid_jax.baselines import protocol
+from acoid_jax.sim.scenarios import SCENARIOS as _SPECS
 
 RESULTS = Path(__file__).resolve().parent / "results"
+SCENARIOS = tuple(_SPECS)  # the paper's four, in its order (acoid_jax.sim.scenarios)
 METHODS = ("ours", "ours_ne", "gcn_gm", "dgmc", "bdgm")
 METRICS = pipeline.METRICS
 REFERENCE_METHODS = ("ref_appearance", "ref_appearance_mean")  # learning-free rows

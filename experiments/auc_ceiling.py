@@ -24,10 +24,11 @@ from pathlib import Path
 import _common as C
 import numpy as np
 
+from acoid_jax import config as config_lib
 from acoid_jax import diagnostics, eval_inputs
 from acoid_jax.embedding import embed_split
 
-SCENARIOS = ("normal-1", "normal-2", "normal-3", "crowd")
+SCENARIOS = C.SCENARIOS
 QUERIES = diagnostics.RETRIEVAL_QUERIES
 TITLES = {
     "z": "learned z' (the protocol's)",
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
         for seed in seeds:
             run = Path(args.work) / "runs" / args.runs / f"{scen}-s{seed}"
             models.append((seed, *eval_inputs.load_checkpoint(run)[:2]))
-        features = models[0][2].data.features if models else "appearance+class+size"
+        features = (models[0][2] if models else config_lib.Config()).data.features
         ref = diagnostics.reference_embeddings(split, "appearance_mean", features)
         rows.append(row(scen, "ref_appearance_mean", "", args.split, ref))
         for seed, params, cfg in models:

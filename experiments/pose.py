@@ -44,7 +44,7 @@ from acoid_jax import cli, coid_eval, pipeline, pose_eval, run_folders
 from acoid_jax import config as config_lib
 from acoid_jax.baselines import pose as bpose
 
-SCENARIOS = ("normal-1", "normal-2", "normal-3", "crowd")
+SCENARIOS = C.SCENARIOS
 OURS = ("ours", "ours_ne", "random_sharing")  # one trained model
 METHODS = (*OURS, *pipeline.BASELINE_NAMES)
 POLICY = {"ours": "ours", "ours_ne": "ours_ne", "random_sharing": "random"}

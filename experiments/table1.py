@@ -40,7 +40,7 @@ import _common as C
 
 from acoid_jax import cli, pipeline
 
-SCENARIOS = ("normal-1", "normal-2", "normal-3", "crowd")
+SCENARIOS = C.SCENARIOS
 
 
 def parse(argv):
