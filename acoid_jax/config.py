@@ -104,6 +104,7 @@ class TrainConfig:
     delta_n: float = 1.4
     temperature: float = 0.1  # contrastive, paper_covis: similarity / temperature = logits
     covis_weight: float = 1.0  # contrastive, paper_covis: weight of the covisibility term
+    spread_weight: float = 0.0  # contrastive: weight of the non-match decorrelation term
     eval_every: int = 200
     checkpoint_every: int = 500
     max_minutes: float = 0.0  # stop training after this wall time (0 = no limit)

@@ -172,6 +172,7 @@ RULES: dict[str, tuple[Any, str]] = {
     "train.delta_n": (_non_negative, ">= 0"),
     "train.temperature": (_positive, "> 0"),
     "train.covis_weight": (_non_negative, ">= 0"),
+    "train.spread_weight": (_non_negative, ">= 0"),
     "train.eval_every": (_at_least_1, ">= 1"),
     "train.checkpoint_every": (_at_least_1, ">= 1"),
     "train.max_minutes": (_non_negative, ">= 0 (0 = no limit)"),

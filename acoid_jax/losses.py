@@ -52,6 +52,7 @@ __all__ = [
     "circle_terms",
     "contrastive_loss",
     "covisibility_term",
+    "spread_term",
     "paper_covis_loss",
     "pair_loss",
     "node_match_accuracy",
@@ -206,9 +207,11 @@ def contrastive_loss(
     *,
     temperature: float = 0.1,
     covis_weight: float = 1.0,
+    spread_weight: float = 0.0,
 ) -> Array:
     """Softmax cross-entropy of the true matches (both directions) plus a logistic
-    covisibility term on cos(m_i, z') (both directions); see the module docstring.
+    covisibility term on cos(m_i, z') (both directions), plus `spread_weight` times
+    the decorrelation term `spread_term`; see the module docstring.
 
     Arguments as `coid_loss`. Returns a scalar: the mean over node anchors that have a
     match, plus `covis_weight` times the mean over valid nodes; 0 for an empty pair.
@@ -223,7 +226,22 @@ def contrastive_loss(
     node = (jnp.sum(e2c) + jnp.sum(c2e)) / jnp.maximum(n_anchor, 1).astype(sim.dtype)
     covis = covisibility_term(m_ego, mask_ego, z_ego, m_col, mask_col, z_col, cov_ego, cov_col,
                               temperature=temperature)  # fmt: skip
-    return node + covis_weight * covis
+    spread = spread_term(sim * temperature, valid & ~corr, mask_ego, mask_col)
+    return node + covis_weight * covis + spread_weight * spread
+
+
+def spread_term(sim: Array, negative: Array, mask_ego: Array, mask_col: Array) -> Array:
+    """Sum of squared cosines over the non-matching valid cross pairs, per valid node
+    of both sides (0 for an empty pair).
+
+    Why: the receiver ranks its nodes by cos(m'_j, z) with z a weighted mean of the
+    sender's nodes, so every non-match cosine adds crosstalk to that score; InfoNCE
+    only asks the match to beat them, not for them to be near 0 (docs/model.md).
+    sim: [O_ego, O_col] cosines, negative: [O_ego, O_col] bool
+    """
+    total = jnp.sum(jnp.where(negative, sim * sim, 0.0))
+    n_node = jnp.sum(mask_ego) + jnp.sum(mask_col)
+    return total / jnp.maximum(n_node, 1).astype(sim.dtype)
 
 
 def covisibility_term(m_ego, mask_ego, z_ego, m_col, mask_col, z_col, cov_ego, cov_col, *,
@@ -285,7 +303,7 @@ def pair_loss(kind: str, *args: Array, **opts) -> Array:
     covis_weight for "contrastive" (options of the other forms are ignored).
     """
     if kind == "contrastive":
-        keep = ("temperature", "covis_weight")
+        keep = ("temperature", "covis_weight", "spread_weight")
         return contrastive_loss(*args, **{k: v for k, v in opts.items() if k in keep})
     if kind == "paper_covis":
         keep = ("gamma", "delta_p", "delta_n", "hinge", "temperature", "covis_weight")

@@ -66,6 +66,7 @@ def pair_objective(params, pair: graph_lib.Pair, mcfg, tcfg) -> StepOut:
         delta_n=tcfg.delta_n,
         temperature=tcfg.temperature,
         covis_weight=tcfg.covis_weight,
+        spread_weight=tcfg.spread_weight,
     )
     hits, count = losses.node_match_accuracy(m_e[-1], mask_e, m_c[-1], mask_c, corr)
     return StepOut(loss, hits, count)

@@ -178,10 +178,12 @@ def test_unknown_kind_raises():
 
 # ------------------------------------------------------------------ contrastive form
 
-contrastive_jit = jax.jit(losses.contrastive_loss, static_argnames=("temperature", "covis_weight"))
+contrastive_jit = jax.jit(
+    losses.contrastive_loss, static_argnames=("temperature", "covis_weight", "spread_weight")
+)
 
 
-def naive_contrastive(batch, t=0.1, w=1.0):
+def naive_contrastive(batch, t=0.1, w=1.0, spread=0.0):
     """The contrastive loss written out per anchor, in float64 NumPy."""
     m_e, k_e, z_e, m_c, k_c, z_c, corr, cov_e, cov_c = (np.asarray(a, np.float64) for a in batch)
     k_e, k_c, corr = k_e.astype(bool), k_c.astype(bool), corr.astype(bool)
@@ -201,15 +203,20 @@ def naive_contrastive(batch, t=0.1, w=1.0):
         for i in np.flatnonzero(k):
             p = 1.0 / (1.0 + np.exp(-(m[i] @ z) / t))
             bce.append(-np.log(p) if cov[i] else -np.log(1.0 - p))
-    return np.mean(node_terms) + w * np.mean(bce)
+    cos = m_e @ m_c.T
+    squares = [
+        cos[i, j] ** 2 for i in np.flatnonzero(k_e) for j in np.flatnonzero(k_c) if not corr[i, j]
+    ]
+    decorrelation = np.sum(squares) / (k_e.sum() + k_c.sum())
+    return np.mean(node_terms) + w * np.mean(bce) + spread * decorrelation
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_contrastive_loss_matches_dense_numpy(seed):
     batch = random_pair(seed)
-    for t, w in ((0.1, 1.0), (0.5, 0.3)):
-        got = float(contrastive_jit(*batch, temperature=t, covis_weight=w))
-        np.testing.assert_allclose(got, naive_contrastive(batch, t, w), rtol=2e-5)
+    for t, w, spread in ((0.1, 1.0, 0.0), (0.5, 0.3, 0.0), (0.2, 1.0, 2.5)):
+        got = float(contrastive_jit(*batch, temperature=t, covis_weight=w, spread_weight=spread))
+        np.testing.assert_allclose(got, naive_contrastive(batch, t, w, spread), rtol=2e-5)
     assert float(losses.pair_loss("contrastive", *batch, temperature=0.1)) == pytest.approx(
         float(contrastive_jit(*batch)), rel=1e-6
     )
@@ -230,6 +237,18 @@ def test_contrastive_loss_ignores_padding_and_is_zero_when_empty():
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
 
 
+def test_spread_term_is_zero_for_orthogonal_non_matches_and_ignores_matches():
+    eye = jnp.eye(4)
+    mask = jnp.array([True, True, True, False])
+    corr = jnp.eye(4, dtype=bool)
+    # matches coincide, every other pair is orthogonal: nothing to decorrelate
+    assert float(losses.spread_term(eye @ eye.T, ~corr, mask, mask)) == 0.0
+    # one non-match pair at cosine 0.6 (valid), one in a padded slot (ignored)
+    sim = (eye @ eye.T).at[1, 2].set(0.6).at[3, 1].set(0.9)
+    negative = ~corr & mask[:, None] & mask[None, :]
+    assert float(losses.spread_term(sim, negative, mask, mask)) == pytest.approx(0.36 / 6)
+
+
 def test_contrastive_loss_prefers_aligned_embeddings():
     batch = list(random_pair(4))
     aligned = np.array(batch[3])
@@ -244,7 +263,16 @@ def test_contrastive_gradient_matches_central_differences(x64):
 
     def f(m_e, z_e, m_c, z_c):
         return losses.contrastive_loss(
-            m_e, batch[1], z_e, m_c, batch[4], z_c, *batch[6:], temperature=0.3, covis_weight=0.7
+            m_e,
+            batch[1],
+            z_e,
+            m_c,
+            batch[4],
+            z_c,
+            *batch[6:],
+            temperature=0.3,
+            covis_weight=0.7,
+            spread_weight=1.5,
         )
 
     from jax.test_util import check_grads
