@@ -20,7 +20,9 @@ Two diagnostics that need no budget and no threshold:
   (Eq. 11). Pooled over both directions and every pair; ties count one half.
   `retrieval_ceilings` scores the same nodes against other queries (the mean of the
   other side's nodes, the mean of its covisible ones, the best single node) to tell
-  whether a low AUC is the graph embedding's or the node embeddings'.
+  whether a low AUC is the graph embedding's or the node embeddings'; `match_contrast`
+  measures how far true matches stand out of the non-match cosines (the crosstalk in
+  a mean-like z).
 
 Host-side NumPy over whole splits, except the per-pair accuracy (vmapped).
 """
@@ -194,6 +196,30 @@ def retrieval_ceilings(pairs: PairEmbeddings) -> dict[str, float]:
       vector: what the node embeddings themselves hold).
     """
     return {k: _pooled_auc(pairs, _query_score(k)) for k in RETRIEVAL_QUERIES}
+
+
+def match_contrast(pairs: PairEmbeddings) -> dict[str, float]:
+    """How far the true matches stand out of the crosstalk, over the valid cross pairs
+    (ego i, collaborator j) of every pair: the mean cosine of true matches, the mean and
+    standard deviation of the other cosines, and `contrast` = match mean / non-match std.
+
+    Why: the receiver's score cos(m'_j, z) with z a mean of ~n sender nodes is one
+    match cosine plus ~n non-match ones, so the retrieval AUC falls with n and rises
+    with the contrast (docs/model.md, session 11). NaN where a kind is absent.
+    """
+    e, c = pairs.ego, pairs.col
+    sim = np.einsum("pod,pqd->poq", np.asarray(e.m, np.float64), np.asarray(c.m, np.float64))
+    match = np.asarray(_matches(pairs))
+    other = np.asarray(e.mask)[:, :, None] & np.asarray(c.mask)[:, None, :] & ~match
+    pos, neg = sim[match], sim[other]
+    nan = float("nan")
+    out = {
+        "match_mean": float(pos.mean()) if pos.size else nan,
+        "nonmatch_mean": float(neg.mean()) if neg.size else nan,
+        "nonmatch_std": float(neg.std()) if neg.size > 1 else nan,
+    }
+    out["contrast"] = out["match_mean"] / out["nonmatch_std"] if out["nonmatch_std"] > 0 else nan
+    return out
 
 
 def diagnose(pairs: PairEmbeddings) -> dict[str, float]:

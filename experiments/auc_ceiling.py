@@ -7,10 +7,11 @@ The retrieval AUC ranks a vehicle's nodes by cos(m_i, z'), z' the other vehicle'
 embedding. A low AUC can come from the node embeddings m (they do not tell covisible
 objects from the rest) or from z' (one vector does not summarise the other scene well
 enough). This scores the same trained node embeddings (ours' finished runs in
-WORK/runs/RUNS/<scenario>-s<seed>, loaded, never trained) against other queries
+WORK/runs/RUNS/<scenario>-s<seed> or --pattern, loaded, never trained) against other queries
 (`diagnostics.retrieval_ceilings`): the learned z', the mean of the other side's valid
 nodes (a learning-free z'), the mean of its covisible nodes (one vector that knows the
-answer), and the best single node (max_j cos(m_i, m'_j)). The learning-free temporal-mean
+answer), and the best single node (max_j cos(m_i, m'_j)), with the contrast of true
+matches over the non-match cosines (`diagnostics.match_contrast`). The learning-free temporal-mean
 reference is scored the same way, once per scenario. Writes
 experiments/results/{tag}.{csv,md} (default tag: auc_ceiling).
 """
@@ -30,6 +31,7 @@ from acoid_jax.embedding import embed_split
 
 SCENARIOS = C.SCENARIOS
 QUERIES = diagnostics.RETRIEVAL_QUERIES
+CONTRAST = ("match_mean", "nonmatch_std", "contrast")
 TITLES = {
     "z": "learned z' (the protocol's)",
     "mean": "mean of the other side's nodes",
@@ -50,6 +52,9 @@ def parser():
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--split", default="test")
     p.add_argument("--tag", default="auc_ceiling")
+    p.add_argument("--pattern", default="{scenario}-s{seed}",
+                   help="a run's folder name under WORK/runs/RUNS/ (e.g. val_study's "
+                   "'{scenario}-w128s1-s{seed}')")  # fmt: skip
     return p
 
 
@@ -57,7 +62,8 @@ def row(scenario: str, model: str, seed, split: str, pairs) -> dict:
     aucs = diagnostics.retrieval_ceilings(pairs)
     head = {"scenario": scenario, "model": model, "seed": seed, "split": split}
     share = {"covisible_share": diagnostics.covisible_share(pairs)}
-    return head | share | {f"auc_{k}": aucs[k] for k in QUERIES}
+    contrast = diagnostics.match_contrast(pairs)
+    return head | share | {f"auc_{k}": aucs[k] for k in QUERIES} | contrast
 
 
 def markdown(rows: list[dict], command: str) -> str:
@@ -69,8 +75,8 @@ def markdown(rows: list[dict], command: str) -> str:
         "",
         "| scenario | model | seeds | covisible share | "
         + " | ".join(TITLES[k] for k in QUERIES)
-        + " |",
-        "|---|---|---|---|" + "---|" * len(QUERIES),
+        + " | match cos / non-match std = contrast |",
+        "|---|---|---|---|" + "---|" * (len(QUERIES) + 1),
     ]
     for scen in dict.fromkeys(r["scenario"] for r in rows):
         for model in ("ours", "ref_appearance_mean"):
@@ -79,6 +85,8 @@ def markdown(rows: list[dict], command: str) -> str:
                 continue
             cells = [C.mean_std([r[f"auc_{k}"] for r in got]) for k in QUERIES]
             share = C.fmt(float(np.mean([r["covisible_share"] for r in got])), 3)
+            means = [float(np.mean([r[k] for r in got])) for k in CONTRAST]
+            cells.append(" / ".join(C.fmt(x, 3) for x in means))
             cells = " | ".join(cells)
             lines.append(f"| {scen} | {model} | {len(got)} | {share} | {cells} |")
     return "\n".join(lines) + "\n"
@@ -97,7 +105,8 @@ def main(argv=None) -> int:
         split = eval_inputs.load_splits(data[scen], [args.split])[0][args.split]
         models = []
         for seed in seeds:
-            run = Path(args.work) / "runs" / args.runs / f"{scen}-s{seed}"
+            name = args.pattern.format(scenario=scen, seed=seed)
+            run = Path(args.work) / "runs" / args.runs / name
             models.append((seed, *eval_inputs.load_checkpoint(run)[:2]))
         features = (models[0][2] if models else config_lib.Config()).data.features
         ref = diagnostics.reference_embeddings(split, "appearance_mean", features)

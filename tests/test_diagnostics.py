@@ -193,6 +193,22 @@ def test_retrieval_ceilings_match_a_loop_and_know_the_easy_answers():
     assert easy["z"] < 1.0  # z' points at an object the other side does not see
 
 
+def test_match_contrast_by_hand():
+    # ego objects 0, 1; collaborator objects 1, 2 and a padded slot (its garbage ignored)
+    ego = Embeddings(np.array([[[1.0, 0.0], [0.6, 0.8]]], np.float32), np.ones((1, 2), bool),
+                     np.zeros((1, 2), np.float32), np.array([[0, 1]], np.int32))  # fmt: skip
+    col_m = np.array([[[0.6, 0.8], [0.0, 1.0], [9.0, 9.0]]], np.float32)
+    col = Embeddings(col_m, np.array([[True, True, False]]), np.zeros((1, 2), np.float32),
+                     np.array([[1, 2, -1]], np.int32))  # fmt: skip
+    got = diagnostics.match_contrast(PairEmbeddings(ego, col))
+    # the match (ego 1, col 0) has cosine 1; the others are 0.6, 0.0 and 0.8
+    others = np.array([0.6, 0.0, 0.8])
+    assert got["match_mean"] == pytest.approx(1.0)
+    assert got["nonmatch_mean"] == pytest.approx(others.mean())
+    assert got["nonmatch_std"] == pytest.approx(others.std())
+    assert got["contrast"] == pytest.approx(1.0 / others.std())
+
+
 def test_auc_ceiling_script_scores_a_finished_run(tmp_path):
     """experiments/auc_ceiling.py loads a finished run and a dataset's split and writes
     one row per seed (its "z" column is the run's own retrieval AUC) and the reference's."""
@@ -224,4 +240,6 @@ def test_auc_ceiling_script_scores_a_finished_run(tmp_path):
     want = diagnostics.retrieval_ceilings(embed_split(params, saved.model, splits["test"]))
     for k in diagnostics.RETRIEVAL_QUERIES:
         assert float(got[1][f"auc_{k}"]) == pytest.approx(want[k], abs=1e-6)
+    contrast = diagnostics.match_contrast(embed_split(params, saved.model, splits["test"]))
+    assert float(got[1]["contrast"]) == pytest.approx(contrast["contrast"], rel=1e-6)
     assert "best single node" in (out / "t.md").read_text()
