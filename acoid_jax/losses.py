@@ -29,7 +29,8 @@ cosine similarities s with a temperature t:
     (softmax cross-entropy of the true match; InfoNCE), both directions;
     covisibility term, per valid node i against the other side's graph embedding z':
         BCE(sigmoid(s(m_i, z') / t), covisible_i), both directions.
-    L = mean over node anchors + covis_weight * mean over covisibility nodes.
+    L = mean over node anchors + covis_weight * mean over covisibility nodes
+        (+ spread_weight * sum of squared non-match cosines / valid nodes, `spread_term`).
 Unlike Eq. 14 it does not ask z to lie within delta_p of every covisible node: only on
 the positive side of a logistic boundary, which a mean embedding can satisfy; and the
 node term is the softmax the matcher (Eq. 13) applies at test time.
@@ -214,11 +215,13 @@ def contrastive_loss(
     the decorrelation term `spread_term`; see the module docstring.
 
     Arguments as `coid_loss`. Returns a scalar: the mean over node anchors that have a
-    match, plus `covis_weight` times the mean over valid nodes; 0 for an empty pair.
+    match, plus `covis_weight` times the mean over valid nodes, plus `spread_weight`
+    times the squared non-match cosines per valid node; 0 for an empty pair.
     """
     corr = corr & mask_ego[:, None] & mask_col[None, :]
     cov_ego, cov_col = cov_ego & mask_ego, cov_col & mask_col
-    sim = (m_ego @ m_col.T) / temperature  # [O_ego, O_col]
+    cos = m_ego @ m_col.T  # [O_ego, O_col]
+    sim = cos / temperature
     valid = mask_ego[:, None] & mask_col[None, :]
     e2c, has_e = _info_nce(sim, corr, valid)  # ego anchors over collaborator nodes
     c2e, has_c = _info_nce(sim.T, corr.T, valid.T)
@@ -226,7 +229,7 @@ def contrastive_loss(
     node = (jnp.sum(e2c) + jnp.sum(c2e)) / jnp.maximum(n_anchor, 1).astype(sim.dtype)
     covis = covisibility_term(m_ego, mask_ego, z_ego, m_col, mask_col, z_col, cov_ego, cov_col,
                               temperature=temperature)  # fmt: skip
-    spread = spread_term(sim * temperature, valid & ~corr, mask_ego, mask_col)
+    spread = spread_term(cos, valid & ~corr, mask_ego, mask_col)
     return node + covis_weight * covis + spread_weight * spread
 
 
