@@ -193,6 +193,11 @@ def _cross_rules(cfg) -> list[str]:
         bad.append(
             f"model.width ({cfg.model.width}) must be a multiple of model.heads ({cfg.model.heads})"
         )
+    if cfg.train.spread_weight > 0 and cfg.train.loss != "contrastive":
+        bad.append(
+            f"train.spread_weight ({cfg.train.spread_weight}) is a term of the contrastive "
+            f"loss only; train.loss is {cfg.train.loss!r} (use contrastive, or weight 0)"
+        )
     if cfg.sharing.budget > cfg.sharing.k_max:
         bad.append(
             f"sharing.budget: must be in 0..sharing.k_max ({cfg.sharing.k_max}), "

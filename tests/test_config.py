@@ -76,6 +76,10 @@ def test_file_then_overrides_precedence(tmp_path):
         ),
         (["--model.normalize", "maybe"], "model.normalize: expected a boolean"),
         (["--model.width", "30"], "multiple of model.heads"),
+        (
+            ["--train.loss", "paper_covis", "--train.spread_weight", "1"],
+            "train.spread_weight (1.0) is a term of the contrastive loss only",
+        ),
         (["--sim.pose_noise", "-1"], "sim.pose_noise"),
         (["--sim.detection_noise", "-0.5"], "sim.detection_noise"),
         (["--train.steps"], "missing value"),
