@@ -91,6 +91,39 @@ def parse(
     return args, cfg
 
 
+def add_host_devices(p: argparse.ArgumentParser) -> None:
+    """The --host-devices flag (`use_host_devices`)."""
+    p.add_argument(
+        "--host-devices",
+        type=int,
+        metavar="N",
+        help="split the CPU into N JAX devices, the batch sharded over them (train ~1.2x "
+        "on 2 cores; docs/training.md); default: JAX's one",
+    )
+
+
+def use_host_devices(n: int | None) -> None:
+    """Make JAX's CPU client N devices (None: leave it as it is).
+
+    Why: one CPU device runs a train step's ops one after another, and the backward's
+    many small ops leave a second core idle; with one device per core each runs its
+    share of the batch (benchmarks/host_devices.py). Must come before JAX runs anything.
+    """
+    if n is None:
+        return
+    if n < 1:
+        raise UserError(f"--host-devices {n}: expected a count >= 1")
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:
+        raise UserError(
+            f"--host-devices {n}: JAX has already started its devices in this process; "
+            "set it at the start (a new process)"
+        ) from None
+
+
 def entry(main: Callable[[Sequence[str] | None], int]) -> Callable[[Sequence[str] | None], int]:
     """Wrap a CLI main so user errors print one line and return 2."""
 

@@ -107,7 +107,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--num-processes", type=int, metavar="N", help="processes in all")
     p.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    cli.add_host_devices(p)
     args, cfg = cli.parse(p, argv, base=default_config())
+    cli.use_host_devices(args.host_devices)
     cli.enable_compile_cache()
     init_distributed(args)
     if args.distributed and jax.process_count() > 1 and not args.data:

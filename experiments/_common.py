@@ -92,7 +92,7 @@ def experiment_parser(doc: str) -> argparse.ArgumentParser:
     """The flags every experiment script shares: --config (and --section.key overrides),
     --quick, --work, --out, --train-runs, --baseline-steps, --baseline-lr, and one
     shorthand per preset value (--seconds, --steps, --batch, --width, --layers,
-    --in-proj, --lr, --window; None = the preset's)."""
+    --in-proj, --lr, --window; None = the preset's), --host-devices."""
     p = cli.parser(None, doc.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
     p.add_argument("--work", default="data/experiments", help="logs, datasets and runs")
@@ -100,6 +100,7 @@ def experiment_parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--train-runs", type=int, help="training runs (default 2; quick 1)")
     p.add_argument("--baseline-steps", type=int, help="baselines' steps (default: the preset's)")
     p.add_argument("--baseline-lr", type=float, help="baselines' lr (default: the preset's)")
+    cli.add_host_devices(p)
     for flag, key in SHORTHANDS.items():
         kind = type(SIZES[key])
         p.add_argument(f"--{flag.replace('_', '-')}", type=kind, help=f"= --{key}")
@@ -111,6 +112,7 @@ def parse(p: argparse.ArgumentParser, argv: Sequence[str] | None):
     and the shorthands given, as overrides for `scenario_config`."""
     own, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
     args = p.parse_args(own)
+    cli.use_host_devices(args.host_devices)
     for flag, key in SHORTHANDS.items():
         if getattr(args, flag) is not None:
             overrides += [f"--{key}", str(getattr(args, flag))]
