@@ -49,14 +49,20 @@ SIZES = {
     "sim.seconds": 30.0,  # simulated seconds per run
     "train.steps": 300,  # our model's training steps
     "train.batch": 16,  # every method's pairs per step
-    "model.width": 64,  # (paper: 128)
+    # width 128 (the paper's) with the decorrelation term: chosen on the validation
+    # splits of all four scenarios in sessions 11-12 (docs/model.md, "Crosstalk").
+    # Results before session 12 were made at width 64, spread 0: add
+    # `--width 64 --spread-weight 0` to their commands to reproduce them.
+    "model.width": 128,
+    "train.spread_weight": 1.0,
     "model.layers": 2,  # (paper: 3)
     "model.in_proj": 64,  # (paper: 256)
     "train.lr": 1e-3,
     "data.window": 5,
     # the published tables were trained in gradient chunks of 32 pairs (the library's
     # default before it moved to 8): the same mean gradient, but ties in ASAP's top-k
-    # take other subgradients, so 32 is kept to reproduce them to the digit
+    # take other subgradients, so 32 is kept to reproduce them (and the validation
+    # study that chose the width) to the digit
     "train.microbatch": 32,
 }
 QUICK = SIZES | {
@@ -91,8 +97,8 @@ def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 def experiment_parser(doc: str) -> argparse.ArgumentParser:
     """The flags every experiment script shares: --config (and --section.key overrides),
     --quick, --work, --out, --train-runs, --baseline-steps, --baseline-lr, and one
-    shorthand per preset value (--seconds, --steps, --batch, --width, --layers,
-    --in-proj, --lr, --window; None = the preset's), --host-devices."""
+    shorthand per preset value (--seconds, --steps, --batch, --width, --spread-weight,
+    --layers, --in-proj, --lr, --window, --microbatch; None = the preset's), --host-devices."""
     p = cli.parser(None, doc.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes: a smoke test")
     p.add_argument("--work", default="data/experiments", help="logs, datasets and runs")

@@ -77,6 +77,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     extra = ["--train.eval_every", str(args.eval_every), "--train.seed", str(args.seed)]
     extra += ["--train.loss", args.loss] if args.loss else []
+    if args.loss and args.loss != "contrastive":  # the preset's term is contrastive's alone
+        extra += ["--train.spread_weight", "0"]
     targets = [("data", args.data)] if args.data else [(s, None) for s in args.scenarios.split(",")]
     t0 = time.perf_counter()
     for scen, folder in targets:

@@ -1,9 +1,10 @@
 """Validation study: our model's F1 / BIS on a scenario's validation run under variants.
 
     python experiments/val_study.py --scenario normal-1 --seeds 0,1 \\
-        "base=" "sun=--train.loss sun" "pool1=--model.pool_ratio 1.0"
+        "base=" "sun=--train.loss sun --train.spread_weight 0" "pool1=--model.pool_ratio 1.0"
     python experiments/val_study.py --data data/cache/normal-2-<hash> --steps 800 \\
-        --batch 32 "contrastive=--train.loss contrastive" "paper=--train.loss paper"
+        --batch 32 "contrastive=--train.loss contrastive" \\
+        "paper=--train.loss paper --train.spread_weight 0"
 
     python experiments/val_study.py --method gcn_gm --data data/cache/normal-3-<hash> \
         --steps 1600 --batch 32 "base=" "distance=pseudo=distance" "drop0=dropout=0.0"
