@@ -1,23 +1,12 @@
 """--host-devices: the CPU split into N JAX devices (cli.use_host_devices)."""
 
-import subprocess
-import sys
-
 import jax.numpy as jnp
 import pytest
 
 from acoid_jax import cli, data
 from acoid_jax import config as C
 from tests.test_train import TINY
-
-
-def run_train(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "acoid_jax.train", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+from tests.test_train import run_cli as run_train
 
 
 def test_train_cli_runs_on_two_host_devices(tmp_path):
