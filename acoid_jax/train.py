@@ -179,12 +179,18 @@ def final_report(cfg: config_lib.Config, params, splits: dict) -> dict:
     return eval_report.report(cfg, params, splits)
 
 
+TRAIN_RUNS = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13)  # 4 and 5 are validation and test
+
+
 def default_config() -> config_lib.Config:
-    """The embedded default: normal-1, six 40-s runs (4 train, 1 val, 1 test), a small
-    model (width 64, 2 layers, in_proj 64) trained for a fixed number of steps with the
-    contrastive loss, so the same command gives the same numbers on every machine and
-    finishes within 10 minutes on a 2-core CPU (docs/training.md has the timing). 800
-    steps: where the validation node accuracy peaked in 1,200 (docs/model.md).
+    """The embedded default: normal-1, fourteen 40-s runs (12 train, 1 val, 1 test), a
+    small model (width 64, 2 layers, in_proj 64) trained for a fixed number of steps with
+    the contrastive loss, so every machine trains the same steps on the same batches and
+    it finishes within 10 minutes on a 2-core CPU (docs/training.md has the timing). 800
+    steps: where the validation node accuracy peaked in 1,200 (docs/model.md). 12
+    training runs, not the library's 4: as good or better on the validation run at every
+    column, over two training seeds (docs/model.md, "The embedded default's data").
+    Validation stays run 4 and test run 5, so the numbers of earlier sessions compare.
 
     What differs from the paper, and why: the model is smaller than the supplement's
     (width 128, 3 layers, in_proj 256: about 8x slower per step on a CPU; reachable with
@@ -197,6 +203,8 @@ def default_config() -> config_lib.Config:
         [
             "--sim.seconds",
             "40",
+            "--data.train_seeds",
+            ",".join(map(str, TRAIN_RUNS)),
             "--model.width",
             "64",
             "--model.layers",
