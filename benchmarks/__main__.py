@@ -62,6 +62,15 @@ def _jobs(quick: bool, out: Path) -> dict[str, tuple[list[str], tuple[str, ...]]
             ],
             (),
         ),
+        "alternating": (
+            [
+                "benchmarks/alternating.py",
+                *(["--rounds", "3", "--min-time", "0.5"] if quick else []),
+                "--out",
+                str(out / "alternating.json"),
+            ],
+            (),
+        ),
         "sweep_throughput": (
             ["benchmarks/sweep_throughput.py", *q, "--out", str(out / "sweep_throughput.json")],
             (),
