@@ -12,24 +12,51 @@ import datetime as _dt
 import json
 import os
 import platform
-import subprocess
 import time
 from pathlib import Path
 
-__all__ = ["RESULTS", "machine_info", "timeit", "write_json", "md_table"]
+__all__ = ["RESULTS", "cpu_model", "machine_info", "timeit", "write_json", "md_table"]
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+# Flags that set a CPU's matmul peak: the kinds our sessions alternate between differ here.
+_VECTOR_UNITS = (("avx512f", "AVX-512"), ("avx512_bf16", "AVX512_BF16"), ("amx_bf16", "AMX"))
+
+
+def _first_block(cpuinfo: str) -> dict[str, str]:
+    """The `key: value` lines of the first processor in /proc/cpuinfo's text."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break
+            continue
+        key, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU as every figure must name it: model name, family / model, and the vector
+    units that set its peak, e.g. 'AMD EPYC (family 25 model 17; AVX-512, AVX512_BF16,
+    no AMX)'. Virtual machines often hide the marketing name ('AMD EPYC'), so family,
+    model and flags are what tell two kinds apart. `cpuinfo`: /proc/cpuinfo's text (read
+    when None); without one, the platform's processor string or 'unknown'."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    f = _first_block(cpuinfo)
+    name = f.get("model name") or platform.processor() or "unknown"
+    if "flags" not in f:
+        return name
+    flags = set(f["flags"].split())
+    units = [label if flag in flags else f"no {label}" for flag, label in _VECTOR_UNITS]
+    where = f"family {f['cpu family']} model {f['model']}; " if "cpu family" in f else ""
+    return f"{name} ({where}{', '.join(units)})"
 
 
 def machine_info(**extra) -> dict:
@@ -39,7 +66,7 @@ def machine_info(**extra) -> dict:
 
     info = {
         "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),

@@ -36,8 +36,8 @@ from acoid_jax.chunking import chunked_vmap
 from acoid_jax.config import TrainConfig
 
 try:  # run as `python benchmarks/alternating.py` or `python -m benchmarks...`
+    from benchmarks import cpu_model
     from benchmarks.embed_throughput import SIZES, F, _flops, _timeit, matmul_peak
-    from benchmarks.pose_throughput import cpu_model
     from benchmarks.train_throughput import _both, pairs_batch
 except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
     from embed_throughput import SIZES, F, _flops, _timeit, matmul_peak

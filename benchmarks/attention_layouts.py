@@ -31,7 +31,7 @@ import numpy as np
 from acoid_jax import model, nn
 
 try:  # run as `python benchmarks/attention_layouts.py` or `python -m benchmarks...`
-    from benchmarks.pose_throughput import cpu_model
+    from benchmarks import cpu_model
 except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
     from pose_throughput import cpu_model
 

@@ -33,7 +33,7 @@ import numpy as np
 from acoid_jax import buckets, config, embedding, model, pipeline, training
 
 try:  # run as `python benchmarks/bucket_throughput.py` or `python -m benchmarks...`
-    from benchmarks.pose_throughput import cpu_model
+    from benchmarks import cpu_model
 except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
     from pose_throughput import cpu_model
 

@@ -22,8 +22,12 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +37,7 @@ from acoid_jax import model
 from acoid_jax.chunking import chunked_vmap
 from acoid_jax.config import ModelConfig
 from acoid_jax.graph import STGraph
+from benchmarks import cpu_model
 
 SIZES = {
     "paper": ModelConfig(in_proj=256, width=128, heads=4, layers=3),
@@ -126,6 +131,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     info = {
+        "cpu": cpu_model(),
         "device": str(jax.devices()[0]),
         "platform": platform.platform(),
         "cpus": os.cpu_count(),

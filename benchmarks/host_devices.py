@@ -27,6 +27,11 @@ import sys
 import time
 from pathlib import Path
 
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import cpu_model  # light: jax is not imported before the device count is set
+
 
 def _force_devices(n: int) -> None:
     """Must run before jax creates its CPU client (i.e. before the first jax import)."""
@@ -35,18 +40,6 @@ def _force_devices(n: int) -> None:
     flag = f"--xla_force_host_platform_device_count={n}"
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
 
 
 def measure(sizes, batch: int, n_dev: int, rounds: int, reps: int) -> list[dict]:
@@ -138,10 +131,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     _force_devices(args.devices)
     load0 = os.getloadavg()
-    print(f"cpu={_cpu_model()} cores={os.cpu_count()} loadavg_start={load0}", flush=True)
+    print(f"cpu={cpu_model()} cores={os.cpu_count()} loadavg_start={load0}", flush=True)
     rows = measure(args.sizes, args.batch, args.devices, args.rounds, args.reps)
     meta = dict(
-        cpu=_cpu_model(),
+        cpu=cpu_model(),
         cores=os.cpu_count(),
         loadavg_start=load0,
         loadavg_end=os.getloadavg(),

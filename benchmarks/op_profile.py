@@ -31,8 +31,8 @@ from acoid_jax import data, model, training
 from acoid_jax.config import TrainConfig
 
 try:  # run as `python benchmarks/op_profile.py` or `python -m benchmarks...`
+    from benchmarks import cpu_model
     from benchmarks.embed_throughput import SIZES
-    from benchmarks.pose_throughput import cpu_model
 except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
     from embed_throughput import SIZES
     from pose_throughput import cpu_model

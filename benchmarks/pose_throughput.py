@@ -25,19 +25,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import pose as P
-from benchmarks import machine_info, md_table, timeit, write_json
-
-
-def cpu_model() -> str:
-    """The CPU model name from /proc/cpuinfo ('unknown' where there is none)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
+from benchmarks import (
+    cpu_model,  # noqa: F401 - the script-mode import of other benchmarks
+    machine_info,
+    md_table,
+    timeit,
+    write_json,
+)
 
 
 def synthetic_pairs(seed: int, batch: int, slots: int, p_valid=0.8, p_out=0.3, noise=0.1):
@@ -68,7 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="write pose_throughput.json here")
     args = ap.parse_args(argv)
 
-    info = machine_info(cpu_proc=cpu_model())
+    info = machine_info()
     print(f"cpu: {info['cpu_proc']} ({info['cores']} cores, load {info['load_avg_1m']})")
     print(f"jax {info['jax']}, numpy {info['numpy']}, device {info['device']}")
     print(f"B={args.batch} pairs, O={args.slots} correspondences, inlier {args.inlier_m} m")

@@ -25,6 +25,12 @@ import platform
 import sys
 import tempfile
 import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import cpu_model
 
 
 def _run(job: dict) -> dict:
@@ -71,6 +77,7 @@ def main(argv=None) -> int:
         "python": platform.python_version(),
         "numpy": numpy.__version__,
         "sumo": libsumo.getVersion()[1],
+        "cpu": cpu_model(),
         "cpus": os.cpu_count(),
         "machine": platform.machine(),
         "loadavg_start": os.getloadavg(),

@@ -20,8 +20,12 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +34,7 @@ import numpy as np
 from acoid_jax.metrics import pair_counts
 from acoid_jax.sharing import Embeddings, PairEmbeddings, share
 from acoid_jax.sweep import make_sweep_fn
+from benchmarks import cpu_model
 
 O, D, T, F = 32, 128, 5, 64
 
@@ -181,6 +186,7 @@ def main(argv=None) -> int:
                 raise
             print(f"model unavailable ({e}); timing on random embeddings")
     info = dict(
+        cpu=cpu_model(),
         device=str(jax.devices()[0]),
         jax=jax.__version__,
         numpy=np.__version__,

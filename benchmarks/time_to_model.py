@@ -32,7 +32,7 @@ from acoid_jax import config as config_lib
 from acoid_jax import diagnostics, pipeline, train, training
 
 try:  # run as `python benchmarks/time_to_model.py` or `python -m benchmarks...`
-    from benchmarks.pose_throughput import cpu_model
+    from benchmarks import cpu_model
 except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
     from pose_throughput import cpu_model
 

@@ -30,8 +30,12 @@ import dataclasses
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +44,7 @@ import numpy as np
 from acoid_jax import data, model, nn, optim, train
 from acoid_jax import graph as graph_lib
 from acoid_jax.config import ModelConfig, TrainConfig
+from benchmarks import cpu_model
 
 try:  # run as `python benchmarks/train_throughput.py` or `python -m benchmarks...`
     from benchmarks.embed_throughput import SIZES, _flops, _timeit, matmul_peak
@@ -211,7 +216,7 @@ def main(argv=None) -> int:
     info = {
         "device": str(jax.devices()[0]),
         "platform": platform.platform(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_model(),
         "cpus": os.cpu_count(),
         "jax": jax.__version__,
         "numpy": np.__version__,
