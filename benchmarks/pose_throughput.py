@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     info = machine_info()
-    print(f"cpu: {info['cpu_proc']} ({info['cores']} cores, load {info['load_avg_1m']})")
+    print(f"cpu: {info['cpu']} ({info['cores']} cores, load {info['load_avg_1m']})")
     print(f"jax {info['jax']}, numpy {info['numpy']}, device {info['device']}")
     print(f"B={args.batch} pairs, O={args.slots} correspondences, inlier {args.inlier_m} m")
 
