@@ -25,8 +25,12 @@ import dataclasses
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import numpy as np
@@ -34,15 +38,9 @@ import numpy as np
 from acoid_jax import embedding, model, training
 from acoid_jax.chunking import chunked_vmap
 from acoid_jax.config import TrainConfig
-
-try:  # run as `python benchmarks/alternating.py` or `python -m benchmarks...`
-    from benchmarks import cpu_model
-    from benchmarks.embed_throughput import SIZES, F, _flops, _timeit, matmul_peak
-    from benchmarks.train_throughput import _both, pairs_batch
-except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from embed_throughput import SIZES, F, _flops, _timeit, matmul_peak
-    from pose_throughput import cpu_model
-    from train_throughput import _both, pairs_batch
+from benchmarks import machine_info
+from benchmarks.embed_throughput import SIZES, F, _flops, _timeit, matmul_peak
+from benchmarks.train_throughput import _both, pairs_batch
 
 
 def programs(size: str, batches: list[int]) -> tuple[dict, dict]:
@@ -122,15 +120,7 @@ def main(argv=None) -> int:
     ap.add_argument("--min-time", type=float, default=1.0, help="seconds timed per point")
     ap.add_argument("--out", default="benchmarks/results/alternating.json")
     args = ap.parse_args(argv)
-    info = {
-        "cpu": cpu_model(),
-        "platform": platform.platform(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "size": args.size,
-        "loadavg_start": os.getloadavg(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-    }
+    info = machine_info(platform=platform.platform(), size=args.size, loadavg_start=os.getloadavg())
     print(" ".join(f"{k}={v}" for k, v in info.items()), flush=True)
     t0 = time.perf_counter()
     points, flops = programs(args.size, args.batches)

@@ -21,19 +21,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from acoid_jax import model, nn
-
-try:  # run as `python benchmarks/attention_layouts.py` or `python -m benchmarks...`
-    from benchmarks import cpu_model
-except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from pose_throughput import cpu_model
+from benchmarks import cpu_model
 
 SHAPES = {"spatial": (320, 32), "temporal": (2048, 5)}
 WIDTH, HEADS = 64, 4

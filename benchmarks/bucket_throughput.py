@@ -23,19 +23,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import sys
 import time
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import numpy as np
 
 from acoid_jax import buckets, config, embedding, model, pipeline, training
-
-try:  # run as `python benchmarks/bucket_throughput.py` or `python -m benchmarks...`
-    from benchmarks import cpu_model
-except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from pose_throughput import cpu_model
+from benchmarks import machine_info
 
 
 def setting(name: str, data, mcfg, steps: int, pairs: int):
@@ -97,15 +96,12 @@ def main(argv=None) -> int:
     data = pipeline.splits(cfg, args.data, ("train",))["train"]
     mcfg = cfg.model  # the paper's size
     occ = buckets.pair_occupancy(data.pair)
-    info = {
-        "cpu": cpu_model(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "data": str(args.data),
-        "pairs": int(data.size),
-        "occupancy_percentiles": {p: float(np.percentile(occ, p)) for p in (10, 25, 50, 75, 90)},
-        "mean_valid_per_frame": float(data.ego.mask[:, -1].sum(-1).mean()),
-    }
+    info = machine_info(
+        data=str(args.data),
+        pairs=int(data.size),
+        occupancy_percentiles={p: float(np.percentile(occ, p)) for p in (10, 25, 50, 75, 90)},
+        mean_valid_per_frame=float(data.ego.mask[:, -1].sum(-1).mean()),
+    )
     print(json.dumps(info))
     runs = {name: setting(name, data, mcfg, args.steps, args.pairs) for name in args.buckets}
     times = {name: {"embed": [], "train": []} for name in runs}

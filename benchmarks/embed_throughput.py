@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
 import time
@@ -37,7 +36,7 @@ from acoid_jax import model
 from acoid_jax.chunking import chunked_vmap
 from acoid_jax.config import ModelConfig
 from acoid_jax.graph import STGraph
-from benchmarks import cpu_model
+from benchmarks import machine_info
 
 SIZES = {
     "paper": ModelConfig(in_proj=256, width=128, heads=4, layers=3),
@@ -130,14 +129,7 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
 
-    info = {
-        "cpu": cpu_model(),
-        "device": str(jax.devices()[0]),
-        "platform": platform.platform(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-    }
+    info = machine_info(platform=platform.platform())
     print(" ".join(f"{k}={v}" for k, v in info.items()))
     rows = []
     for size in args.sizes:

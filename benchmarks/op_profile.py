@@ -21,21 +21,20 @@ import collections
 import glob
 import json
 import re
+import sys
 import tempfile
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 import jax.numpy as jnp
 
 from acoid_jax import data, model, training
 from acoid_jax.config import TrainConfig
-
-try:  # run as `python benchmarks/op_profile.py` or `python -m benchmarks...`
-    from benchmarks import cpu_model
-    from benchmarks.embed_throughput import SIZES
-except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from embed_throughput import SIZES
-    from pose_throughput import cpu_model
+from benchmarks import cpu_model
+from benchmarks.embed_throughput import SIZES
 
 WRAPPERS = ("ThunkExecutor", "SlinkyThreadPool", "Await")
 

@@ -26,7 +26,6 @@ import numpy as np
 
 from acoid_jax import pose as P
 from benchmarks import (
-    cpu_model,  # noqa: F401 - the script-mode import of other benchmarks
     machine_info,
     md_table,
     timeit,

@@ -30,7 +30,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks import cpu_model
+from benchmarks import machine_info
 
 
 def _run(job: dict) -> dict:
@@ -71,17 +71,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
     import libsumo
-    import numpy
 
-    env = {
-        "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "sumo": libsumo.getVersion()[1],
-        "cpu": cpu_model(),
-        "cpus": os.cpu_count(),
-        "machine": platform.machine(),
-        "loadavg_start": os.getloadavg(),
-    }
+    env = machine_info(
+        sumo=libsumo.getVersion()[1], machine=platform.machine(), loadavg_start=os.getloadavg()
+    )
     print(json.dumps(env))
     rows = []
     ctx = multiprocessing.get_context("spawn")

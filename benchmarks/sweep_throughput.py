@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -29,12 +27,11 @@ if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from acoid_jax.metrics import pair_counts
 from acoid_jax.sharing import Embeddings, PairEmbeddings, share
 from acoid_jax.sweep import make_sweep_fn
-from benchmarks import cpu_model
+from benchmarks import machine_info
 
 O, D, T, F = 32, 128, 5, 64
 
@@ -185,16 +182,8 @@ def main(argv=None) -> int:
             if args.embed == "model":
                 raise
             print(f"model unavailable ({e}); timing on random embeddings")
-    info = dict(
-        cpu=cpu_model(),
-        device=str(jax.devices()[0]),
-        jax=jax.__version__,
-        numpy=np.__version__,
-        python=platform.python_version(),
-        cpu_count=os.cpu_count(),
-        load_avg_1m=os.getloadavg()[0],  # a shared machine: timings scale with the load
-        embeddings="model" if embed else "random",
-    )
+    # load_avg_1m among them: a shared machine's timings scale with its load
+    info = machine_info(embeddings="model" if embed else "random")
     print(json.dumps(info))
     scale = 0.3 if args.quick else 1.0
     coid_rows = bench_coid((1, 256, 1024), embed, scale)

@@ -21,20 +21,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import jax
+if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from acoid_jax import config as config_lib
 from acoid_jax import diagnostics, pipeline, train, training
-
-try:  # run as `python benchmarks/time_to_model.py` or `python -m benchmarks...`
-    from benchmarks import cpu_model
-except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from pose_throughput import cpu_model
+from benchmarks import machine_info
 
 
 def run(cfg, splits, setting: str) -> dict:
@@ -71,9 +68,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     cfg = train.default_config()
     splits = pipeline.splits(cfg, args.data, ("train", "val"))
-    info = {"cpu": cpu_model(), "cpus": os.cpu_count(), "jax": jax.__version__,
-            "train_pairs": splits["train"].size, "val_pairs": splits["val"].size,
-            "steps": cfg.train.steps, "eval_every": cfg.train.eval_every}  # fmt: skip
+    info = machine_info(train_pairs=splits["train"].size, val_pairs=splits["val"].size,
+                        steps=cfg.train.steps, eval_every=cfg.train.eval_every)  # fmt: skip
     print(json.dumps(info), flush=True)
     rows = []
     for setting in args.settings:

@@ -39,17 +39,12 @@ if __package__ in (None, ""):  # run as a script: make `benchmarks` importable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from acoid_jax import data, model, nn, optim, train
 from acoid_jax import graph as graph_lib
 from acoid_jax.config import ModelConfig, TrainConfig
-from benchmarks import cpu_model
-
-try:  # run as `python benchmarks/train_throughput.py` or `python -m benchmarks...`
-    from benchmarks.embed_throughput import SIZES, _flops, _timeit, matmul_peak
-except ModuleNotFoundError:  # pragma: no cover - script mode without the repo on sys.path
-    from embed_throughput import SIZES, _flops, _timeit, matmul_peak
+from benchmarks import machine_info
+from benchmarks.embed_throughput import SIZES, _flops, _timeit, matmul_peak
 
 T, O, F = 5, 32, 64
 
@@ -213,16 +208,7 @@ def main(argv=None) -> int:
     # The library's training defaults (lr 1e-4, clip 1.0, contrastive loss, gradient
     # chunks of train.microbatch pairs); steps only matter to the schedule, constant here.
     tcfg = TrainConfig()
-    info = {
-        "device": str(jax.devices()[0]),
-        "platform": platform.platform(),
-        "cpu": cpu_model(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-        "loadavg_start": os.getloadavg(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-    }
+    info = machine_info(platform=platform.platform(), loadavg_start=os.getloadavg())
     print(" ".join(f"{k}={v}" for k, v in info.items()), flush=True)
     rows, profiles = [], {}
     for size in args.sizes:
