@@ -13,10 +13,16 @@ so the figure is the mean ± std over seeds. Writes experiments/results/
 fig5_temporal{,-quick}.csv (one row per T and seed, with node accuracy, retrieval AUC
 and the temporal-mean reference's values at that T), fig5_temporal{,-quick}-mean.csv
 (mean and std per T) and .png.
+
+Resumable in parts: rows already in the output CSV (same T and seed) are kept, not
+recomputed, and the mean, std and plot cover every row there, so
+`--windows 3 --seeds 1` adds one cell to a figure made before. Rows of other settings
+belong under another `--tag`.
 """
 
 from __future__ import annotations
 
+import csv
 import time
 from pathlib import Path
 
@@ -26,6 +32,24 @@ import numpy as np
 from acoid_jax import cli, pipeline
 
 COLUMNS = (*C.METRICS, *C.DIAGNOSTICS)  # per run: P, R, F1, BIS, node accuracy, AUC
+
+
+def kept_rows(path: Path) -> list[dict]:
+    """The rows of the CSV at `path` (an earlier call's output), window and seed as ints
+    and every metric as a float; [] when there is none."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [
+            {k: int(v) if k in ("window", "seed") else float(v) for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
+
+
+def seeds_label(summary: list[dict]) -> str:
+    """'3 seeds', or '2-3 seeds' where the windows have different numbers of them."""
+    lo, hi = min(r["seeds"] for r in summary), max(r["seeds"] for r in summary)
+    return f"{lo if lo == hi else f'{lo}-{hi}'} seed{'s' * (hi > 1)}"
 
 
 def summarise(rows: list[dict], windows: list[int]) -> list[dict]:
@@ -58,8 +82,13 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     tag = args.tag or ("fig5_temporal-quick" if args.quick else "fig5_temporal")
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
-    rows, t0 = [], time.perf_counter()
+    rows, t0 = kept_rows(out / f"{tag}.csv"), time.perf_counter()
+    done = {(r["window"], r["seed"]) for r in rows}
     for t in windows:
+        todo = [s for s in seeds if (t, s) not in done]
+        if not todo:
+            print(f"T={t}: seeds {seeds} kept from {out / f'{tag}.csv'}")
+            continue
         cfg = C.scenario_config(
             args.scenario,
             args,
@@ -68,7 +97,7 @@ def main(argv=None) -> int:
             extra=["--data.window", str(t)],
         )
         splits = pipeline.splits(cfg, args.data, log=lambda s: print("   ", s))
-        for seed in seeds:
+        for seed in todo:
             run_dir = work / "runs" / tag / f"T{t}-s{seed}"
             got = C.ours_rows(cfg, splits, run_dir, seed)
             ref = got["ref_appearance_mean"]  # the learning-free level at this T
@@ -77,6 +106,8 @@ def main(argv=None) -> int:
                 | {f"ref_mean_{m}": ref[m] for m in COLUMNS}
             )
             print(f"T={t} seed {seed}: BIS {got['ours']['bis']:.4f}, F1 {got['ours']['f1']:.4f}")
+    rows.sort(key=lambda r: (r["window"], r["seed"]))
+    windows = sorted({r["window"] for r in rows})  # the figure covers every kept row
     refs = [f"ref_mean_{m}" for m in COLUMNS]
     C.write_csv(out / f"{tag}.csv", rows, ["window", "seed", *COLUMNS, *refs])
     summary = summarise(rows, windows)
@@ -95,7 +126,7 @@ def main(argv=None) -> int:
             yerr=[r["bis_std"] for r in summary],
             fmt="o-",
             capsize=3,
-            label=f"mean ± std, {len(seeds)} seed{'s' * (len(seeds) > 1)}",
+            label=f"mean ± std, {seeds_label(summary)}",
         )
         ax.legend(fontsize=7)
         ax.set_xlabel("window length T (frames)")

@@ -315,3 +315,36 @@ def test_table1_extend_goes_on_from_a_copy_of_the_other_tags_run(tmp_path, monke
     assert (src / "checkpoint.npz").read_bytes() == b"1600 steps"
     T.run_part("normal-1", "ours", 2, None, {}, ["ours"], args, work, "long")  # none to copy
     assert seen[-1] == work / "runs" / "long" / "normal-1-s2" and not seen[-1].exists()
+
+
+def test_fig5_temporal_keeps_finished_cells(tmp_path, monkeypatch):
+    """Fig. 5 (left) is made in parts: rows already in its CSV (same T and seed) are kept,
+    a later call trains only the missing cells, and the mean and std cover every row."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location("fig5", ROOT / "experiments" / "fig5_temporal.py")
+    F = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(F)
+    monkeypatch.setattr(F.pipeline, "splits", lambda *a, **k: {})  # no simulation
+    trained = []
+
+    def fake_rows(cfg, splits, run_dir, seed):
+        t = cfg.data.window
+        trained.append((t, seed))
+        row = {m: float(10 * t + seed) for m in F.COLUMNS}
+        return {"ours": row, "ref_appearance_mean": {m: 0.5 for m in F.COLUMNS}}
+
+    monkeypatch.setattr(F.C, "ours_rows", fake_rows)
+    where = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r"), "--tag", "f5"]
+    assert F.main(["--windows", "1,5", "--seeds", "0,1", *where]) == 0
+    assert trained == [(1, 0), (1, 1), (5, 0), (5, 1)]
+    trained.clear()
+    assert F.main(["--windows", "3,5", "--seeds", "1", *where]) == 0
+    assert trained == [(3, 1)]  # T = 5 seed 1 was kept
+    got = [
+        (int(r["window"]), int(r["seed"]), float(r["bis"])) for r in rows(tmp_path / "r" / "f5.csv")
+    ]
+    assert got == [(1, 0, 10.0), (1, 1, 11.0), (3, 1, 31.0), (5, 0, 50.0), (5, 1, 51.0)]
+    mean = rows(tmp_path / "r" / "f5-mean.csv")
+    assert [(r["window"], r["seeds"]) for r in mean] == [("1", "2"), ("3", "1"), ("5", "2")]
+    assert float(mean[2]["bis_mean"]) == 50.5 and float(mean[1]["bis_std"]) == 0.0
+    assert F.seeds_label([{"seeds": 2}, {"seeds": 3}]) == "2-3 seeds"
