@@ -26,7 +26,8 @@ stops; a baseline's missing folder is trained into); `--baseline-runs` points th
 baselines elsewhere (e.g. a plateau-budget Table I).
 
 Resumable: rows already in the output CSV (same scenario, method, seed) are kept and not
-recomputed (`--fresh` starts over); results are written after every row. Writes
+recomputed (`--fresh` starts over); results are written after every row, and the
+tables show every method in the CSV, not only this call's `--methods`. Writes
 experiments/results/{tag}.{csv,md} (tag: pose / pose-quick, or --tag).
 """
 
@@ -330,7 +331,9 @@ def write(out: Path, tag: str, rows, methods, note: str) -> None:
 
     rows = sorted(rows, key=key)
     C.write_csv(out / f"{tag}.csv", rows, list(FIELDS))
-    shown = [m for m in METHODS if m in methods]
+    # every method in the CSV, not only this call's: a one-cell rerun keeps the whole table
+    kept = {r["method"] for r in rows}
+    shown = [m for m in METHODS if m in methods or m in kept]
     (out / f"{tag}.md").write_text(markdown(rows, shown, note))
     write_heatmaps(rows, shown, out, tag)
 

@@ -31,6 +31,12 @@ def test_pose_resumes_from_its_csv(tmp_path):
     assert got == ["ours", "random_sharing", "gcn_gm"]
     md = (out / "pose-quick.md").read_text()
     assert "| normal-1 | 0.6000 | 0.2000 | 3.00 | gcn_gm 0.4000 | yes |" in md
+    # a call for fewer methods keeps every method of the CSV in the tables
+    fewer = ["--methods", "ours,random_sharing", "--work", str(tmp_path / "w")]
+    run("pose.py", "--quick", *POSE_ARGS, *fewer, "--out", str(out))
+    again = (out / "pose-quick.md").read_text()
+    assert "| normal-1 | 0.6000 | 0.2000 | 3.00 | gcn_gm 0.4000 | yes |" in again
+    assert [r["method"] for r in rows(out / "pose-quick.csv")] == got
     if importlib.util.find_spec("matplotlib"):  # Fig. 4-style: k per round x rounds
         assert (out / "pose-quick-heatmap-normal-1.png").stat().st_size > 0
 
