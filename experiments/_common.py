@@ -279,6 +279,15 @@ def dataset_test_logs(folder: str | Path) -> list[str]:
     return [s["path"] for s in sources.get("test", [])]
 
 
+def read_csv(path: Path) -> list[dict]:
+    """The rows of the CSV at path (values as strings), [] when there is none: an earlier
+    call's output, which the resumable scripts keep."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def write_csv(path: Path, rows: list[dict], fields: list[str] | None = None) -> None:
     """rows as CSV at path (columns: `fields`, default the first row's keys)."""
     with open(path, "w", newline="") as f:

@@ -22,7 +22,6 @@ belong under another `--tag`.
 
 from __future__ import annotations
 
-import csv
 import time
 from pathlib import Path
 
@@ -37,13 +36,10 @@ COLUMNS = (*C.METRICS, *C.DIAGNOSTICS)  # per run: P, R, F1, BIS, node accuracy,
 def kept_rows(path: Path) -> list[dict]:
     """The rows of the CSV at `path` (an earlier call's output), window and seed as ints
     and every metric as a float; [] when there is none."""
-    if not path.exists():
-        return []
-    with open(path, newline="") as f:
-        return [
-            {k: int(v) if k in ("window", "seed") else float(v) for k, v in r.items()}
-            for r in csv.DictReader(f)
-        ]
+    return [
+        {k: int(v) if k in ("window", "seed") else float(v) for k, v in r.items()}
+        for r in C.read_csv(path)
+    ]
 
 
 def seeds_label(summary: list[dict]) -> str:

@@ -33,7 +33,6 @@ experiments/results/{tag}.{csv,md} (tag: pose / pose-quick, or --tag).
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from pathlib import Path
@@ -238,11 +237,7 @@ def baseline_row(
     return row
 
 
-def read_rows(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return list(csv.DictReader(f))
+read_rows = C.read_csv  # pose_noise reads its CSV through this name
 
 
 def _f(x) -> float:
