@@ -2,20 +2,24 @@
 
     python experiments/fig4_bandwidth.py            # scenario normal-2, k = 1..16, R = 1..8
     python experiments/fig4_bandwidth.py --quick    # tiny smoke version
-    python experiments/fig4_bandwidth.py --data data/cache/normal-2-<hash> --steps 1600 \
-        --batch 32 --baseline-steps 1600 --seed 1 \
-        --ours-run data/experiments/runs/table1-scale/normal-2-s1 \
-        --dgmc-run data/experiments/runs/table1-scale/normal-2-dgmc-s1
+    python experiments/fig4_bandwidth.py --data data/cache/normal-2-<hash> --steps 4000 \
+        --batch 32 --baseline-steps 6400 --seeds 0,2 \
+        --ours-run 'data/experiments/runs/table1-w128/normal-2-s{seed}' \
+        --dgmc-run 'data/experiments/runs/table1-w128/normal-2-dgmc-s{seed}'
 
 Trains our model and DGMC on the scenario's training runs (as table1.py does), chooses
 each threshold on the validation run at the paper's operating point (k = 4, R = 3), and
 scores the test run at every (k, R). Ours is one vmapped, jitted sweep over budgets with
 the rounds axis from the scan; DGMC gets random query nodes under the same budgets; the
 learning-free temporal-mean appearance (`ref_appearance_mean`) is swept as ours is.
-`--data` uses a built dataset; `--ours-run` takes our model from a finished training
-run folder (its model config must be this one's), `--dgmc-run` is DGMC's run folder (a
-finished run of the same settings, e.g. a Table I part's, is loaded, not retrained).
-Writes experiments/results/fig4_bandwidth{,-quick}.{csv,png} (`--tag`: another name).
+`--seeds` are training seeds (default 0): one grid per method and seed, the figure is
+their mean. Resumable by seed: a seed whose every grid is already in the tag's CSV (an
+earlier call's) is kept, not scored again. `--data` uses a built dataset; `--ours-run`
+takes our model from a finished training run folder (its model config must be this
+one's), `--dgmc-run` is DGMC's run folder (a finished run of the same settings, e.g. a
+Table I part's, is loaded, not retrained); with several seeds, either path holds `{seed}`.
+Writes experiments/results/fig4_bandwidth{,-quick}.csv (one row per method, seed and
+setting), `-mean.csv` (mean ± std over the seeds) and `.png` (`--tag`: another name).
 """
 
 from __future__ import annotations
@@ -29,18 +33,130 @@ import numpy as np
 
 from acoid_jax import cli, eval_inputs, pipeline
 
+METHODS = ("dgmc", "ours", "ref_appearance_mean")  # the CSV's and the figure's order
+TITLES = {"dgmc": "DGMC", "ours": "Ours", "ref_appearance_mean": "Temporal mean (no learning)"}
+
+
+def run_path(template: str | None, seed: int, n_seeds: int) -> str | None:
+    """The run folder of `seed`: `template` with `{seed}` filled in."""
+    if template is None:
+        return None
+    if n_seeds > 1 and "{seed}" not in template:
+        raise SystemExit(f"{template}: with several --seeds a run path must hold {{seed}}")
+    return template.replace("{seed}", str(seed))
+
+
+def load_ours(path: str, cfg) -> pipeline.Ours:
+    params, saved, meta = eval_inputs.load_checkpoint(path)
+    if saved.model != cfg.model:
+        raise SystemExit(f"{path} was trained with another model config")
+    if meta.get("step") != saved.train.steps:
+        raise SystemExit(f"{path} stopped at step {meta.get('step')} of {saved.train.steps}")
+    print(f"ours: {path}, trained {meta.get('step')} steps")
+    return pipeline.Ours(params, saved.model)
+
+
+def seed_grids(seed, cfg, splits, ks, args, work, tag, n_seeds) -> dict[str, tuple]:
+    """{method: (F1 [K, R] collaborator -> ego, τ)} of training seed `seed`; each τ is
+    chosen on the validation run at the operating point (k = 4, R = 3)."""
+    ours_run = run_path(args.ours_run, seed, n_seeds)
+    if ours_run:
+        ours = load_ours(ours_run, cfg)
+    else:
+        ours = pipeline.fit(
+            "ours", cfg, splits, seed=seed, out=work / "runs" / tag / f"ours-s{seed}"
+        )
+    ours = pipeline.score(ours, cfg, splits, policy="ours", grid=ks, seed=seed)
+    ref = pipeline.Reference("appearance_mean")
+    ref = pipeline.score(ref, cfg, splits, policy="ours", grid=ks, seed=seed)
+    drun = run_path(args.dgmc_run, seed, n_seeds) or work / "runs" / tag / f"dgmc-s{seed}"
+    dgmc = pipeline.fit("dgmc", cfg, splits, seed=seed, out=drun, **C.fit_options(args))
+    dgmc = pipeline.score(dgmc, cfg, splits, grid=ks, seed=seed)
+    got = {"dgmc": dgmc, "ours": ours, "ref_appearance_mean": ref}
+    return {m: (np.asarray(s.metrics.f1[..., 0]), float(s.tau.value)) for m, s in got.items()}
+
+
+def kept_grids(rows: list[dict], budgets, rmax: int) -> dict[int, dict]:
+    """{seed: {method: (F1 [K, R], τ)}} of the seeds whose every method's full (k, R) grid
+    is in `rows` (an earlier call's CSV); other seeds are scored again."""
+    kept = {}
+    for seed in sorted({int(r["seed"]) for r in rows if r.get("seed", "") != ""}):
+        grids = {}
+        for m in METHODS:
+            cells = {
+                (int(r["budget"]), int(r["rounds"])): r
+                for r in rows
+                if r["method"] == m and int(r["seed"]) == seed
+            }
+            want = [(int(k), j + 1) for k in budgets for j in range(rmax)]
+            if set(cells) != set(want):
+                break
+            f1 = np.array([float(cells[c]["f1"]) for c in want]).reshape(len(budgets), rmax)
+            grids[m] = (f1, float(cells[want[0]]["tau"]))
+        else:
+            kept[seed] = grids
+    return kept
+
+
+def write_csvs(out: Path, tag: str, grids: dict, budgets) -> dict[str, np.ndarray]:
+    """Every (method, seed, k, R) into `{tag}.csv`, their mean ± std over the seeds into
+    `{tag}-mean.csv`. grids: {seed: {method: (F1 [K, R], τ)}}. Returns {method: [S, K, R]}."""
+    seeds = sorted(grids)
+    stack = {m: np.stack([grids[s][m][0] for s in seeds]) for m in METHODS}
+    _, rmax = stack["ours"].shape[1:]
+    with open(out / f"{tag}.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "seed", "budget", "rounds", "f1", "tau"])
+        for m in METHODS:
+            for s in seeds:
+                f1, tau = grids[s][m]
+                for i, k in enumerate(budgets):
+                    for r in range(rmax):
+                        w.writerow([m, s, int(k), r + 1, f"{f1[i, r]:.4f}", f"{tau:.3f}"])
+    with open(out / f"{tag}-mean.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "budget", "rounds", "f1_mean", "f1_std", "seeds"])
+        for m in METHODS:
+            mean, std = stack[m].mean(0), stack[m].std(0, ddof=1) if len(seeds) > 1 else None
+            for i, k in enumerate(budgets):
+                for r in range(rmax):
+                    sd = "" if std is None else f"{std[i, r]:.4f}"
+                    w.writerow([m, int(k), r + 1, f"{mean[i, r]:.4f}", sd, len(seeds)])
+    return stack
+
+
+def summary(tag: str, stack: dict, wall: float) -> str:
+    """One line: best F1, F1 at the operating point (k = 4, R = 3, or the grid's corner
+    below it) and where ours is above DGMC and the reference (on the means, and in every
+    seed)."""
+    mean = {m: v.mean(0) for m, v in stack.items()}
+    o, d, r = mean["ours"], mean["dgmc"], mean["ref_appearance_mean"]
+    k, n = min(4, o.shape[0]), min(3, o.shape[1])
+    every = int((stack["ours"] > stack["dgmc"]).all(0).sum())
+    return (
+        f"{tag}: wall {wall:.0f} s; {len(stack['ours'])} seed(s), means: best F1 ours "
+        f"{o.max():.3f}, dgmc {d.max():.3f}, reference {r.max():.3f}; at k={k}, R={n}: ours "
+        f"{o[k - 1, n - 1]:.3f}, dgmc {d[k - 1, n - 1]:.3f}, reference {r[k - 1, n - 1]:.3f}; "
+        f"ours above DGMC at {int((o > d).sum())} of {o.size} settings ({every} in every "
+        f"seed), above the reference at {int((o > r).sum())}"
+    )
+
 
 def main(argv=None) -> int:
     p = C.experiment_parser(__doc__)
     p.add_argument("--scenario", default="normal-2")
     p.add_argument("--max-budget", type=int, default=None)
     p.add_argument("--max-rounds", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default=None, help="training seeds, comma-separated (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="one training seed (= --seeds N)")
     p.add_argument("--data", default=None, help="a built dataset folder of --scenario")
     p.add_argument("--ours-run", default=None, help="a finished training run of ours")
     p.add_argument("--dgmc-run", default=None, help="DGMC's run folder (reused if finished)")
     p.add_argument("--tag", default=None)
     args = C.parse(p, argv)
+    if args.seeds is not None and args.seed is not None:
+        raise SystemExit("give --seeds or --seed, not both")
+    seeds = [int(s) for s in (args.seeds or str(args.seed or 0)).split(",") if s]
     cli.enable_compile_cache()
     kmax = args.max_budget or (4 if args.quick else 16)
     rmax = args.max_rounds or (3 if args.quick else 8)
@@ -52,59 +168,24 @@ def main(argv=None) -> int:
     splits = pipeline.splits(cfg, args.data, log=lambda s: print("   ", s))
     budgets = np.arange(1, kmax + 1)
     ks = pipeline.budget_grid(budgets, rmax)  # [K, R]: k nodes in each of R rounds
-
-    # ours: one trained model, one sweep program; DGMC: random query nodes, same budgets.
-    # Each τ is chosen on the validation run at the operating point (k = 4, R = 3).
-    if args.ours_run:
-        params, saved, meta = eval_inputs.load_checkpoint(args.ours_run)
-        if saved.model != cfg.model:
-            raise SystemExit(f"{args.ours_run} was trained with another model config")
-        if meta.get("step") != saved.train.steps:
-            raise SystemExit(
-                f"{args.ours_run} stopped at step {meta.get('step')} of {saved.train.steps}"
-            )
-        print(f"ours: {args.ours_run}, trained {meta.get('step')} steps")
-        ours = pipeline.Ours(params, saved.model)
-    else:
-        run = work / "runs" / tag / f"ours-s{args.seed}"
-        ours = pipeline.fit("ours", cfg, splits, seed=cfg.train.seed, out=run)
-    ours = pipeline.score(ours, cfg, splits, policy="ours", grid=ks, seed=args.seed)
-    ref = pipeline.score(
-        pipeline.Reference("appearance_mean"), cfg, splits, policy="ours", grid=ks, seed=args.seed
-    )
-    drun = args.dgmc_run or work / "runs" / tag / f"dgmc-s{args.seed}"
-    dgmc = pipeline.fit("dgmc", cfg, splits, seed=args.seed, out=drun, **C.fit_options(args))
-    dgmc = pipeline.score(dgmc, cfg, splits, grid=ks, seed=args.seed)
-    f1_ours = ours.metrics.f1[..., 0]  # [K, R], collaborator -> ego
-    f1_dgmc = dgmc.metrics.f1[..., 0]
-    f1_ref = ref.metrics.f1[..., 0]
-    tau, dtau = ours.tau.value, dgmc.tau.value
-    grids = (("dgmc", f1_dgmc, dtau), ("ours", f1_ours, tau), (ref.method, f1_ref, ref.tau.value))
-
-    with open(out / f"{tag}.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["method", "budget", "rounds", "f1", "tau"])
-        for name, grid, t in grids:
-            for i, k in enumerate(budgets):
-                for r in range(rmax):
-                    w.writerow([name, int(k), r + 1, f"{grid[i, r]:.4f}", f"{t:.3f}"])
+    kept = kept_grids(C.read_csv(out / f"{tag}.csv"), budgets, rmax)
+    grids = {s: kept[s] for s in seeds if s in kept}
+    print(f"seeds kept from {tag}.csv: {sorted(grids) or 'none'}")
+    for s in seeds:
+        if s not in grids:
+            grids[s] = seed_grids(s, cfg, splits, ks, args, work, tag, len(seeds))
+    stack = write_csvs(out, tag, grids, budgets)
     try:
         from acoid_jax.plots import plot_sweep_heatmaps
 
-        names = ["DGMC", "Ours", "Temporal mean (no learning)"]
-        plot_sweep_heatmaps(
-            np.stack([f1_dgmc, f1_ours, f1_ref]), budgets, names, out / f"{tag}.png"
-        )
+        names = [TITLES[m] for m in METHODS]
+        if len(seeds) > 1:
+            names = [f"{n}, mean of {len(seeds)} seeds" for n in names]
+        mean = np.stack([stack[m].mean(0) for m in METHODS])
+        plot_sweep_heatmaps(mean, budgets, names, out / f"{tag}.png")
     except ImportError as err:
         print(f"no plot: {err}")
-    print(
-        f"{tag}: wall {time.perf_counter() - t0:.0f} s; best F1 ours {f1_ours.max():.3f}, "
-        f"dgmc {f1_dgmc.max():.3f}, reference {f1_ref.max():.3f}; at k=4, R=3: ours "
-        f"{f1_ours[3 if kmax > 3 else -1, 2]:.3f}, dgmc {f1_dgmc[3 if kmax > 3 else -1, 2]:.3f}, "
-        f"reference {f1_ref[3 if kmax > 3 else -1, 2]:.3f}; ours above DGMC at "
-        f"{int((f1_ours > f1_dgmc).sum())} of {f1_ours.size} settings, above the reference at "
-        f"{int((f1_ours > f1_ref).sum())}"
-    )
+    print(summary(tag, stack, time.perf_counter() - t0))
     return 0
 
 

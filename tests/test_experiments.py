@@ -5,6 +5,7 @@ import importlib.util
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from _scripts import ROOT, rows, run
 
@@ -348,3 +349,47 @@ def test_fig5_temporal_keeps_finished_cells(tmp_path, monkeypatch):
     assert [(r["window"], r["seeds"]) for r in mean] == [("1", "2"), ("3", "1"), ("5", "2")]
     assert float(mean[2]["bis_mean"]) == 50.5 and float(mean[1]["bis_std"]) == 0.0
     assert F.seeds_label([{"seeds": 2}, {"seeds": 3}]) == "2-3 seeds"
+
+
+def test_fig4_bandwidth_seeds_resume_and_mean(tmp_path, monkeypatch):
+    """Fig. 4 over several training seeds: one grid per method and seed in the CSV, their
+    mean ± std in -mean.csv; a later call scores only the seeds not yet in the CSV; with
+    several seeds a given run path must name its seed."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location(
+        "fig4", ROOT / "experiments" / "fig4_bandwidth.py"
+    )
+    F = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(F)
+    monkeypatch.setattr(F.pipeline, "splits", lambda *a, **k: {})  # no simulation
+    scored = []
+
+    def fake_grids(seed, cfg, splits, ks, args, work, tag, n_seeds):
+        scored.append((seed, F.run_path(args.ours_run, seed, n_seeds)))
+        k, r = ks.shape
+        base = np.arange(k * r, dtype=float).reshape(k, r) / 100
+        return {m: (base + 0.1 * i + seed / 10, 0.5) for i, m in enumerate(F.METHODS)}
+
+    monkeypatch.setattr(F, "seed_grids", fake_grids)
+    where = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r"), "--tag", "f4"]
+    grid = ["--max-budget", "3", "--max-rounds", "2"]
+    assert F.main([*grid, "--seed", "1", "--ours-run", "runs/a", *where]) == 0
+    assert scored == [(1, "runs/a")]
+    scored.clear()
+    with pytest.raises(SystemExit, match="seed"):
+        F.main([*grid, "--seeds", "0,1", "--ours-run", "runs/a", *where])
+    assert F.main([*grid, "--seeds", "0,1", "--ours-run", "runs/s{seed}", *where]) == 0
+    assert scored == [(0, "runs/s0")]  # seed 1 was kept from the CSV
+    got = rows(tmp_path / "r" / "f4.csv")
+    assert len(got) == 3 * 2 * 3 * 2  # methods x seeds x budgets x rounds
+    assert {(r["method"], r["seed"]) for r in got} == {(m, s) for m in F.METHODS for s in "01"}
+    mean = {
+        (r["method"], r["budget"], r["rounds"]): r for r in rows(tmp_path / "r" / "f4-mean.csv")
+    }
+    cell = mean[("ours", "3", "2")]  # base 0.05 + 0.1 (ours) + seeds 0.0 and 0.1
+    assert float(cell["f1_mean"]) == pytest.approx(0.20) and cell["seeds"] == "2"
+    assert float(cell["f1_std"]) == pytest.approx(np.std([0.15, 0.25], ddof=1), abs=1e-4)
+    # a grid of another size is not the kept one: every seed is scored again
+    scored.clear()
+    assert F.main(["--max-budget", "2", "--max-rounds", "2", "--seeds", "0,1", *where]) == 0
+    assert [s for s, _ in scored] == [0, 1]
