@@ -180,7 +180,7 @@ def main(argv=None) -> int:
 
         names = [TITLES[m] for m in METHODS]
         if len(seeds) > 1:
-            names = [f"{n}, mean of {len(seeds)} seeds" for n in names]
+            names = [f"{n}\n(mean of {len(seeds)} seeds)" for n in names]
         mean = np.stack([stack[m].mean(0) for m in METHODS])
         plot_sweep_heatmaps(mean, budgets, names, out / f"{tag}.png")
     except ImportError as err:
