@@ -24,7 +24,6 @@ setting), `-mean.csv` (mean ± std over the seeds) and `.png` (`--tag`: another 
 
 from __future__ import annotations
 
-import csv
 import time
 from pathlib import Path
 
@@ -79,22 +78,23 @@ def seed_grids(seed, cfg, splits, ks, args, work, tag, n_seeds) -> dict[str, tup
 def kept_grids(rows: list[dict], budgets, rmax: int) -> dict[int, dict]:
     """{seed: {method: (F1 [K, R], τ)}} of the seeds whose every method's full (k, R) grid
     is in `rows` (an earlier call's CSV); other seeds are scored again."""
+    want = [(int(k), j + 1) for k in budgets for j in range(rmax)]
+    cells: dict[tuple, dict] = {}  # (seed, method) -> {(k, R): row}
+    for r in rows:
+        if r.get("seed", "") != "":
+            key = (int(r["seed"]), r["method"])
+            cells.setdefault(key, {})[(int(r["budget"]), int(r["rounds"]))] = r
     kept = {}
-    for seed in sorted({int(r["seed"]) for r in rows if r.get("seed", "") != ""}):
-        grids = {}
-        for m in METHODS:
-            cells = {
-                (int(r["budget"]), int(r["rounds"])): r
-                for r in rows
-                if r["method"] == m and int(r["seed"]) == seed
+    for seed in sorted({s for s, _ in cells}):
+        got = [cells.get((seed, m), {}) for m in METHODS]
+        if all(set(c) == set(want) for c in got):
+            kept[seed] = {
+                m: (
+                    np.array([float(c[w]["f1"]) for w in want]).reshape(len(budgets), rmax),
+                    float(c[want[0]]["tau"]),
+                )
+                for m, c in zip(METHODS, got, strict=True)
             }
-            want = [(int(k), j + 1) for k in budgets for j in range(rmax)]
-            if set(cells) != set(want):
-                break
-            f1 = np.array([float(cells[c]["f1"]) for c in want]).reshape(len(budgets), rmax)
-            grids[m] = (f1, float(cells[want[0]]["tau"]))
-        else:
-            kept[seed] = grids
     return kept
 
 
@@ -103,25 +103,23 @@ def write_csvs(out: Path, tag: str, grids: dict, budgets) -> dict[str, np.ndarra
     `{tag}-mean.csv`. grids: {seed: {method: (F1 [K, R], τ)}}. Returns {method: [S, K, R]}."""
     seeds = sorted(grids)
     stack = {m: np.stack([grids[s][m][0] for s in seeds]) for m in METHODS}
-    _, rmax = stack["ours"].shape[1:]
-    with open(out / f"{tag}.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["method", "seed", "budget", "rounds", "f1", "tau"])
-        for m in METHODS:
-            for s in seeds:
-                f1, tau = grids[s][m]
-                for i, k in enumerate(budgets):
-                    for r in range(rmax):
-                        w.writerow([m, s, int(k), r + 1, f"{f1[i, r]:.4f}", f"{tau:.3f}"])
-    with open(out / f"{tag}-mean.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["method", "budget", "rounds", "f1_mean", "f1_std", "seeds"])
-        for m in METHODS:
-            mean, std = stack[m].mean(0), stack[m].std(0, ddof=1) if len(seeds) > 1 else None
-            for i, k in enumerate(budgets):
-                for r in range(rmax):
-                    sd = "" if std is None else f"{std[i, r]:.4f}"
-                    w.writerow([m, int(k), r + 1, f"{mean[i, r]:.4f}", sd, len(seeds)])
+    cells = [(i, int(k), r) for i, k in enumerate(budgets) for r in range(stack["ours"].shape[2])]
+    each = [
+        {"method": m, "seed": s, "budget": k, "rounds": r + 1}
+        | {"f1": f"{grids[s][m][0][i, r]:.4f}", "tau": f"{grids[s][m][1]:.3f}"}
+        for m in METHODS
+        for s in seeds
+        for i, k, r in cells
+    ]
+    C.write_csv(out / f"{tag}.csv", each)
+    std = {m: v.std(0, ddof=1) if len(seeds) > 1 else None for m, v in stack.items()}
+    mean = [
+        {"method": m, "budget": k, "rounds": r + 1, "f1_mean": f"{stack[m].mean(0)[i, r]:.4f}"}
+        | {"f1_std": "" if std[m] is None else f"{std[m][i, r]:.4f}", "seeds": len(seeds)}
+        for m in METHODS
+        for i, k, r in cells
+    ]
+    C.write_csv(out / f"{tag}-mean.csv", mean)
     return stack
 
 
