@@ -36,13 +36,9 @@ METHODS = ("dgmc", "ours", "ref_appearance_mean")  # the CSV's and the figure's 
 TITLES = {"dgmc": "DGMC", "ours": "Ours", "ref_appearance_mean": "Temporal mean (no learning)"}
 
 
-def run_path(template: str | None, seed: int, n_seeds: int) -> str | None:
+def run_path(template: str | None, seed: int) -> str | None:
     """The run folder of `seed`: `template` with `{seed}` filled in."""
-    if template is None:
-        return None
-    if n_seeds > 1 and "{seed}" not in template:
-        raise SystemExit(f"{template}: with several --seeds a run path must hold {{seed}}")
-    return template.replace("{seed}", str(seed))
+    return None if template is None else template.replace("{seed}", str(seed))
 
 
 def load_ours(path: str, cfg) -> pipeline.Ours:
@@ -55,10 +51,10 @@ def load_ours(path: str, cfg) -> pipeline.Ours:
     return pipeline.Ours(params, saved.model)
 
 
-def seed_grids(seed, cfg, splits, ks, args, work, tag, n_seeds) -> dict[str, tuple]:
+def seed_grids(seed, cfg, splits, ks, args, work, tag) -> dict[str, tuple]:
     """{method: (F1 [K, R] collaborator -> ego, τ)} of training seed `seed`; each τ is
     chosen on the validation run at the operating point (k = 4, R = 3)."""
-    ours_run = run_path(args.ours_run, seed, n_seeds)
+    ours_run = run_path(args.ours_run, seed)
     if ours_run:
         ours = load_ours(ours_run, cfg)
     else:
@@ -68,7 +64,7 @@ def seed_grids(seed, cfg, splits, ks, args, work, tag, n_seeds) -> dict[str, tup
     ours = pipeline.score(ours, cfg, splits, policy="ours", grid=ks, seed=seed)
     ref = pipeline.Reference("appearance_mean")
     ref = pipeline.score(ref, cfg, splits, policy="ours", grid=ks, seed=seed)
-    drun = run_path(args.dgmc_run, seed, n_seeds) or work / "runs" / tag / f"dgmc-s{seed}"
+    drun = run_path(args.dgmc_run, seed) or work / "runs" / tag / f"dgmc-s{seed}"
     dgmc = pipeline.fit("dgmc", cfg, splits, seed=seed, out=drun, **C.fit_options(args))
     dgmc = pipeline.score(dgmc, cfg, splits, grid=ks, seed=seed)
     got = {"dgmc": dgmc, "ours": ours, "ref_appearance_mean": ref}
@@ -155,6 +151,9 @@ def main(argv=None) -> int:
     if args.seeds is not None and args.seed is not None:
         raise SystemExit("give --seeds or --seed, not both")
     seeds = [int(s) for s in (args.seeds or str(args.seed or 0)).split(",") if s]
+    for path in (args.ours_run, args.dgmc_run):
+        if len(seeds) > 1 and path is not None and "{seed}" not in path:
+            raise SystemExit(f"{path}: with several --seeds a run path must hold {{seed}}")
     cli.enable_compile_cache()
     kmax = args.max_budget or (4 if args.quick else 16)
     rmax = args.max_rounds or (3 if args.quick else 8)
@@ -171,7 +170,7 @@ def main(argv=None) -> int:
     print(f"seeds kept from {tag}.csv: {sorted(grids) or 'none'}")
     for s in seeds:
         if s not in grids:
-            grids[s] = seed_grids(s, cfg, splits, ks, args, work, tag, len(seeds))
+            grids[s] = seed_grids(s, cfg, splits, ks, args, work, tag)
     stack = write_csvs(out, tag, grids, budgets)
     try:
         from acoid_jax.plots import plot_sweep_heatmaps

@@ -364,8 +364,8 @@ def test_fig4_bandwidth_seeds_resume_and_mean(tmp_path, monkeypatch):
     monkeypatch.setattr(F.pipeline, "splits", lambda *a, **k: {})  # no simulation
     scored = []
 
-    def fake_grids(seed, cfg, splits, ks, args, work, tag, n_seeds):
-        scored.append((seed, F.run_path(args.ours_run, seed, n_seeds)))
+    def fake_grids(seed, cfg, splits, ks, args, work, tag):
+        scored.append((seed, F.run_path(args.ours_run, seed)))
         k, r = ks.shape
         base = np.arange(k * r, dtype=float).reshape(k, r) / 100
         return {m: (base + 0.1 * i + seed / 10, 0.5) for i, m in enumerate(F.METHODS)}
