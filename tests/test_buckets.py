@@ -159,7 +159,7 @@ def test_bucketed_training_compiles_once_per_capacity(mixed, tmp_path):
         model=SMALL,
         train=config.TrainConfig(steps=8, batch=4, buckets="6,10", eval_every=8, lr=1e-3),
     )
-    res = training.train(cfg, mixed, mixed, tmp_path / "run", quiet=True)
+    res = training.train(cfg, mixed, None, tmp_path / "run", quiet=True)
     assert res.stopped == "done" and res.step == 8
     batch_at, shapes = training.batches(cfg.train, mixed)
     assert shapes == 3

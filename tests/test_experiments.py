@@ -116,16 +116,16 @@ def test_val_study_smoke(tmp_path):
         "--out",
         str(tmp_path / "r"),
         "base=",
-        "pool1=--model.pool_ratio 1.0",
+        "short=--train.steps 2",  # the same programs as base: nothing compiled again
     )
     got = rows(tmp_path / "r" / "val_study-normal-1.csv")
     assert [(r["variant"], r["overrides"]) for r in got] == [
         ("base", ""),
-        ("pool1", "--model.pool_ratio 1.0"),
+        ("short", "--train.steps 2"),
     ]
     for r in got:
         assert 0.0 <= float(r["ours_f1"]) <= 1.0 and 0.0 <= float(r["ours_ne_f1"]) <= 1.0
-    assert '"variant": "pool1"' in out
+    assert '"variant": "short"' in out
     # a baseline's variants are settings of its Config, BDGM's rejection chosen on val
     out = run(
         "val_study.py",
@@ -133,15 +133,30 @@ def test_val_study_smoke(tmp_path):
         *("--steps", "3", "--method", "bdgm", "--tag", "bdgm"),
         *("--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
         "base=",
-        "distance=pseudo=distance mc_samples=2 cat=false",
+        "pyg=init=pyg",  # other initial params, the same programs
     )
     got = rows(tmp_path / "r" / "val_study-bdgm.csv")
-    assert [r["variant"] for r in got] == ["base", "distance"]
+    assert [r["variant"] for r in got] == ["base", "pyg"]
     for r in got:
         assert 0.0 <= float(r["f1"]) <= 1.0 and 0.0 <= float(r["node_acc"]) <= 1.0
         assert 0.0 < float(r["reject_threshold"]) <= 1.0
-    with pytest.raises(AssertionError, match="expected FIELD=VALUE of"):
-        run("val_study.py", "--quick", "--method", "gcn_gm", "bad=nope=1")
+
+
+def test_val_study_baseline_settings_are_typed_by_the_config(monkeypatch):
+    """A baseline variant's FIELD=VALUE settings take the types of its Config's defaults;
+    an unknown field or a value of the wrong type is a clear error."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location("vs", ROOT / "experiments" / "val_study.py")
+    V = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(V)
+    got = V.baseline_options("bdgm", ["pseudo=polar", "mc_samples=2", "cat=false"])
+    assert got == {"pseudo": "polar", "mc_samples": 2, "cat": False}
+    assert V.baseline_options("bdgm", ["dropout=0.5"]) == {"dropout": 0.5}
+    with pytest.raises(SystemExit, match="gcn_gm: expected FIELD=VALUE of"):
+        V.baseline_options("gcn_gm", ["nope=1"])
+    for bad in ("mc_samples=two", "cat=maybe", "cat=", "width"):
+        with pytest.raises(SystemExit, match="bdgm: "):
+            V.baseline_options("bdgm", [bad])
 
 
 def test_learning_curve_of_a_baseline(tmp_path):

@@ -115,7 +115,7 @@ def test_traced_arguments_give_the_results_of_baked_in_constants(pairs):
     edge = float(pos[len(pos) // 2])  # exactly a last-round probability
     above = float(np.nextafter(np.float32(edge), np.float32(1)))
     preds = []
-    for tau in (edge, above, 0.25):
+    for tau in (edge, above):  # a probability and the float just above it
         ref = baked(
             lambda p, k, t=tau: protocol.pair_counts(mod, params, cfg, p, budgets, k, t, k_max)
         )

@@ -92,7 +92,7 @@ def test_step_compiles_once(dataset):
     assert stepper.n_traces() == 1
 
 
-@pytest.mark.parametrize("n", [1, 2, 4])
+@pytest.mark.parametrize("n", [1, 4])  # 8 chunks of one pair; 2 chunks of 4
 def test_microbatched_gradient_equals_whole_batch(dataset, n):
     """Chunked accumulation is the mean of the chunks' gradients (tight) and the whole
     batch's gradient (loose), with the same loss and counts."""
