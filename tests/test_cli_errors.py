@@ -1,8 +1,10 @@
 """Bad input on the command line: one ``error:`` line, exit 2, no traceback, nothing written.
 
-One subprocess per cause of issue 14 (each fails before any simulation or JAX compile),
-then resume: a failed ``--resume`` keeps the run's config.toml, and metrics.jsonl has
-each step once after a run is resumed from an earlier checkpoint.
+Every cause of issue 14 fails before any simulation or JAX compile: each is checked by
+the command's `main` in this process, and a few of them in a subprocess too (the exit
+status and stderr a user sees; starting one costs about 3 s of importing JAX). Then
+resume: a failed ``--resume`` keeps the run's config.toml, and metrics.jsonl has each
+step once after a run is resumed from an earlier checkpoint.
 """
 
 from __future__ import annotations
@@ -34,6 +36,14 @@ def run_cli(module, *args, cwd):
         env=env,
         timeout=180,
     )
+
+
+def run_main(main, *args, cwd, capsys, monkeypatch):
+    """`main(args)` in this process, run from `cwd`, as the CompletedProcess of a subprocess."""
+    monkeypatch.chdir(cwd)
+    code = main(list(args))
+    got = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, got.out, got.err)
 
 
 def tree_digest(folder) -> dict:
@@ -92,12 +102,25 @@ def _expand(args, tmp_path):
 
 
 @pytest.mark.parametrize("args, needle", CAUSES, ids=[" ".join(a) for a, _ in CAUSES])
-def test_train_cli_bad_input(args, needle, tmp_path, run_dir):
+def test_train_cli_bad_input(args, needle, tmp_path, run_dir, capsys, monkeypatch):
+    args = _expand(args, tmp_path)
+    before = tree_digest(tmp_path)
+    res = run_main(train.main, "--out", str(run_dir), *args, cwd=tmp_path, capsys=capsys,
+                   monkeypatch=monkeypatch)  # fmt: skip
+    assert_user_error(res, needle)
+    assert tree_digest(tmp_path) == before  # no run folder, log or cache touched
+
+
+IN_A_PROCESS = [CAUSES[0], CAUSES[4], CAUSES[13]]  # a config rule, check_sim, --config
+
+
+@pytest.mark.parametrize("args, needle", IN_A_PROCESS, ids=[" ".join(a) for a, _ in IN_A_PROCESS])
+def test_train_cli_bad_input_in_a_process(args, needle, tmp_path, run_dir):
     args = _expand(args, tmp_path)
     before = tree_digest(tmp_path)
     res = run_cli("acoid_jax.train", "--out", str(run_dir), *args, cwd=tmp_path)
     assert_user_error(res, needle)
-    assert tree_digest(tmp_path) == before  # no run folder, log or cache touched
+    assert tree_digest(tmp_path) == before
 
 
 @pytest.mark.parametrize("args, needle", CAUSES[:4] + CAUSES[6:8] + CAUSES[-3:-1])
