@@ -116,7 +116,7 @@ def test_val_study_smoke(tmp_path):
         "--out",
         str(tmp_path / "r"),
         "base=",
-        "short=--train.steps 2",  # the same programs as base: nothing compiled again
+        "short=--train.steps 2",  # the model of base: its step programs again
     )
     got = rows(tmp_path / "r" / "val_study-normal-1.csv")
     assert [(r["variant"], r["overrides"]) for r in got] == [
@@ -133,7 +133,7 @@ def test_val_study_smoke(tmp_path):
         *("--steps", "3", "--method", "bdgm", "--tag", "bdgm"),
         *("--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
         "base=",
-        "pyg=init=pyg",  # other initial params, the same programs
+        "pyg=init=pyg",  # other initial params, the model of base
     )
     got = rows(tmp_path / "r" / "val_study-bdgm.csv")
     assert [r["variant"] for r in got] == ["base", "pyg"]
