@@ -23,36 +23,3 @@ os.environ.setdefault("ACOID_JAX_CACHE", _CACHE)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-# The files in order of their cost, heaviest first (measured in one run of the suite,
-# session 18; the rest follow in collection order). `--dist loadfile` hands whole files
-# to the workers from one queue: when the longest start first, both workers finish
-# together (longest-processing-time-first), where xdist's default order (by test count)
-# left one idle for about 8 % of the run while the other ran a long file at the end.
-HEAVIEST_FIRST = (
-    "test_experiments.py",
-    "test_train.py",
-    "test_buckets.py",
-    "test_cli_errors.py",
-    "test_pipeline.py",
-    "test_protocol.py",
-    "test_sweep.py",
-    "test_baselines.py",
-    "test_experiments_pose.py",
-    "test_losses.py",
-    "test_host_devices.py",
-    "test_sim.py",
-    "test_evaluate.py",
-    "test_baseline_pose.py",
-    "test_pose.py",
-    "test_pose_eval.py",
-    "test_diagnostics.py",
-    "test_distributed.py",
-    "test_model.py",
-    "test_chunking.py",
-)
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(HEAVIEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest

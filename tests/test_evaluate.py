@@ -73,10 +73,11 @@ def test_checkpoint_from_before_distance_scale_reads_metres(setup, tmp_path):
 
 def test_embed_split_chunks_pad_and_match_the_model(setup):
     params, test = setup["params"], setup["splits"]["test"]
+    before = evaluate.embed_traces(MODEL)  # earlier tests in this process may have traced it
     full = evaluate.embed_split(params, MODEL, test, batch=8)  # 3 full chunks
     part = evaluate.embed_split(params, MODEL, test.take(np.arange(20)), batch=8)  # last padded
     assert full.ego.m.shape == (24, 6, 16) and full.col.z.shape == (24, 16)
-    assert evaluate.embed_traces(MODEL) == 1  # one program for every chunk and both calls
+    assert evaluate.embed_traces(MODEL) - before <= 1  # one program: every chunk, both calls
     for a, b in zip(jax.tree.leaves(part), jax.tree.leaves(full), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b)[:20], rtol=1e-5, atol=1e-6)
     # the current frame of the model's own output, and object ids only on valid slots
