@@ -196,18 +196,22 @@ def test_node_accuracy_is_ours_diagnostic_for_a_baseline():
 def test_choose_reject_searches_rejection_and_tau_jointly(pairs):
     """BDGM's rejection threshold and τ chosen together: each grid point agrees with
     choose_tau of the module rejecting inside `probs` at that threshold, and the best
-    of the grid is kept (ties: the first, least rejecting)."""
+    of the grid is kept (ties: the first, least rejecting). The threshold is an argument
+    of the program: every threshold runs the one compiled program."""
     cfg = bdgm.Config(width=8, kernel_size=3, dropout=0.2, mc_samples=3)
     params = jax.jit(bdgm.init, static_argnums=(1, 2))(jax.random.key(2), cfg, 4)
     budgets, n = np.array([2, 2]), int(pairs.ego.mask.shape[0])
     kw = {"k_max": 6, "batch": n}
     f1s = []
+    protocol.choose_tau(bdgm, params, cfg, pairs, budgets, **kw)
+    before = protocol.n_traces()
     for u in (1.0, 0.9, 0.8):
         u_got, tau, f1 = protocol.choose_reject(bdgm, params, cfg, pairs, budgets, grid=(u,), **kw)
         inside = dataclasses.replace(cfg, reject_threshold=u)
         assert u_got == u
         assert tau == protocol.choose_tau(bdgm, params, inside, pairs, budgets, **kw)
         f1s.append(f1)
+    assert protocol.n_traces() == before  # no threshold traced a program of its own
     assert len(set(f1s)) > 1  # rejection changed what is predicted
     u, _, f1 = protocol.choose_reject(bdgm, params, cfg, pairs, budgets, grid=(1.0, 0.9, 0.8), **kw)
     assert f1 == max(f1s) and u == (1.0, 0.9, 0.8)[f1s.index(max(f1s))]

@@ -10,8 +10,9 @@ list (`fusion.fuse` with the estimated pose, merging only RANSAC's inliers by de
 and `fusion.fusion_quality`), exactly as `pose_eval` does for ours.
 
 One cached, jitted, vmapped program per (module, module config, k_max, PoseOptions),
-as `protocol._program`: params, pairs, pose inputs, keys, budgets `[B_k, R]` and τ are
-its arguments, so budgets, τ and trained params of one shape share a compiled program
+as `protocol._program`: params, pairs, pose inputs, keys, budgets `[B_k, R]`, τ and a
+rejecting module's rejection threshold are its arguments, so budgets, τ, thresholds and
+trained params of one shape share a compiled program
 (`n_traces()` counts traces). The host reduces like ours: `pose.pose_summary` over the
 pairs and the fusion counts summed (`pose_grid` -> `pose_eval.PoseGrid`, `pose_metrics`
 -> the dict of `pose_eval.pose_metrics`).
@@ -19,6 +20,7 @@ pairs and the fusion counts summed (`pose_grid` -> `pose_eval.PoseGrid`, `pose_m
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -27,7 +29,14 @@ import numpy as np
 
 from acoid_jax import data as data_lib
 from acoid_jax import sharing, tracing
-from acoid_jax.baselines.protocol import _match, _static_key, _stub_embeddings, _tau
+from acoid_jax.baselines.protocol import (
+    _match,
+    _static_key,
+    _stub_embeddings,
+    _tau,
+    split_threshold,
+    with_threshold,
+)
 from acoid_jax.batching import padded_chunks
 from acoid_jax.graph import Pair
 from acoid_jax.pose import (
@@ -69,23 +78,29 @@ _PROGRAMS: dict = {}
 
 def _program(module, cfg, k_max: int, opts: PoseOptions) -> Callable:
     """`fn(params, pairs [P], inputs [P], keys [P], budgets [B_k, R], tau) -> PairPose
-    [P, B_k, R]`, jitted; module, cfg, k_max and the options are closed over (static)."""
-    cache_key = (_static_key(module), _static_key(cfg), k_max, opts)
+    [P, B_k, R]`, jitted; module, cfg (but its rejection threshold, an argument as in
+    `protocol._program`), k_max and the options are closed over (static)."""
+    static, threshold = split_threshold(cfg)
+    cache_key = (_static_key(module), _static_key(static), k_max, opts)
     if cache_key not in _PROGRAMS:
 
-        def one(params, pair, inp, key, budgets, tau):
+        def one(cfg, params, pair, inp, key, budgets, tau):
             def per_budget(b):
                 return pair_pose(module, params, cfg, pair, inp, b, key, tau, k_max, opts)
 
             return jax.vmap(per_budget)(budgets)
 
-        def run(params, pairs, inputs, keys, budgets, tau):
+        def run(params, pairs, inputs, keys, budgets, tau, threshold):
             tracing.count(("baseline_pose", *cache_key[2:]))  # once per trace, not per call
+            per_pair = functools.partial(one, with_threshold(static, threshold))
             axes = (None, 0, 0, 0, None, None)
-            return jax.vmap(one, in_axes=axes)(params, pairs, inputs, keys, budgets, tau)
+            return jax.vmap(per_pair, in_axes=axes)(params, pairs, inputs, keys, budgets, tau)
 
-        _PROGRAMS[cache_key] = (jax.jit(run), module, cfg)  # module, cfg: pinned for ids
-    return _PROGRAMS[cache_key][0]
+        _PROGRAMS[cache_key] = (jax.jit(run), module, static)  # module, cfg: pinned for ids
+    fn = _PROGRAMS[cache_key][0]
+    return lambda params, pairs, inputs, keys, budgets, tau: fn(
+        params, pairs, inputs, keys, budgets, tau, threshold
+    )
 
 
 def n_traces() -> int:

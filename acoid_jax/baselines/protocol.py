@@ -7,15 +7,17 @@ with the baseline's own correspondence distribution (`module.probs`). Counts and
 metrics are those of `acoid_jax.metrics`, so every method is scored by one code path.
 
 `choose_tau` and `evaluate` run one compiled, vmapped program per (module, module config,
-k_max, kind), cached here: params, budgets, τ, keys and pairs are its arguments, so a
-sweep over budgets of one length, over τ or over trained params compiles once (a new
-number of rounds, pair shape or batch size is a new shape and traces once more).
+k_max, kind), cached here: params, budgets, τ, keys, pairs and a rejecting module's
+rejection threshold are its arguments, so a sweep over budgets of one length, over τ,
+over rejection thresholds or over trained params compiles once (a new number of rounds,
+pair shape or batch size is a new shape and traces once more).
 `n_traces()` counts the traces (tests).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -138,6 +140,22 @@ def _static_key(x):
     return x
 
 
+def split_threshold(cfg) -> tuple[Any, jax.Array]:
+    """(`cfg` with its rejection threshold at 1.0, the threshold as a traced scalar): a
+    module config with a `reject_threshold` (BDGM's, chosen on validation) keys one
+    program for every threshold; other configs are returned as they are, with 1.0."""
+    if not hasattr(cfg, "reject_threshold"):
+        return cfg, _tau(1.0)
+    return dataclasses.replace(cfg, reject_threshold=1.0), _tau(cfg.reject_threshold)
+
+
+def with_threshold(cfg, threshold):
+    """`cfg` with the (traced) rejection threshold put back, inside a program."""
+    if not hasattr(cfg, "reject_threshold"):
+        return cfg
+    return dataclasses.replace(cfg, reject_threshold=threshold)
+
+
 def _program(kind: str, module, cfg, k_max: int) -> Callable:
     """The jitted, vmapped program `fn(params, pairs [P], keys [P], x, tau)` of one kind:
 
@@ -147,39 +165,45 @@ def _program(kind: str, module, cfg, k_max: int) -> Callable:
     * "node_acc": x, τ unused -> `node_hits` per pair.
 
     module and cfg are closed over (cfg is static: shapes and Python branches of
-    `module.probs` read it); everything that changes within a sweep is an argument."""
-    key = (kind, _static_key(module), _static_key(cfg), k_max)
+    `module.probs` read it), but for its rejection threshold (`split_threshold`), which
+    the returned function passes as an argument; everything that changes within a sweep
+    is an argument."""
+    static, threshold = split_threshold(cfg)
+    key = (kind, _static_key(module), _static_key(static), k_max)
     if key not in _PROGRAMS:
         if kind == "candidates":
 
-            def one(params, pair, k, budgets, tau):
+            def one(cfg, params, pair, k, budgets, tau):
                 return _candidates(module, params, cfg, pair, budgets, k, k_max)
 
         elif kind == "random":
 
-            def one(params, pair, k, budgets, tau):
+            def one(cfg, params, pair, k, budgets, tau):
                 return pair_counts(module, params, cfg, pair, budgets, k, tau, k_max)
 
         elif kind == "given":
 
-            def one(params, pair, k, res, tau):
+            def one(cfg, params, pair, k, res, tau):
                 return counts_given_sent(module, params, cfg, pair, res, k, tau)
 
         elif kind == "node_acc":
 
-            def one(params, pair, k, _, tau):
+            def one(cfg, params, pair, k, _, tau):
                 return node_hits(module, params, cfg, pair, k)
 
         else:
             raise ValueError(f"unknown program kind {kind!r}")
         x_axis = 0 if kind == "given" else None
 
-        def run(params, pairs, keys, x, tau):
+        def run(params, pairs, keys, x, tau, threshold):
             tracing.count(("protocol", kind))
-            return jax.vmap(one, in_axes=(None, 0, 0, x_axis, None))(params, pairs, keys, x, tau)
+            per_pair = functools.partial(one, with_threshold(static, threshold))
+            axes = (None, 0, 0, x_axis, None)
+            return jax.vmap(per_pair, in_axes=axes)(params, pairs, keys, x, tau)
 
-        _PROGRAMS[key] = (jax.jit(run), module, cfg)  # module, cfg: pinned for their ids
-    return _PROGRAMS[key][0]
+        _PROGRAMS[key] = (jax.jit(run), module, static)  # module, cfg: pinned for their ids
+    fn = _PROGRAMS[key][0]
+    return lambda params, pairs, keys, x, tau: fn(params, pairs, keys, x, tau, threshold)
 
 
 def n_traces() -> int:
