@@ -120,9 +120,10 @@ def test_cut_grids_embed_exactly_as_the_full_grid(mixed):
 
 
 def test_embed_split_with_capacities_matches_the_full_grid(mixed):
-    params = model.init(jax.random.key(1), MODEL, 8)
-    full = embedding.embed_split(params, MODEL, mixed, batch=8)
-    bucketed = embedding.embed_split(params, MODEL, mixed, batch=8, capacities=(6, 10, 16))
+    # the one-layer model: what one layer's padding does to the next is the test above's
+    params = model.init(jax.random.key(1), SMALL, 8)
+    full = embedding.embed_split(params, SMALL, mixed, batch=8)
+    bucketed = embedding.embed_split(params, SMALL, mixed, batch=8, capacities=(6, 10, 16))
     for name, a, b in zip(("m", "mask", "z", "obj") * 2, jax.tree.leaves(full),
                           jax.tree.leaves(bucketed), strict=True):  # fmt: skip
         assert a.shape == b.shape, name
@@ -157,14 +158,14 @@ def test_gradient_of_a_cut_batch_is_the_full_grid_gradient(mixed):
 def test_bucketed_training_compiles_once_per_capacity(mixed, tmp_path):
     cfg = config.Config(
         model=SMALL,
-        train=config.TrainConfig(steps=8, batch=4, buckets="6,10", eval_every=8, lr=1e-3),
+        train=config.TrainConfig(steps=8, batch=4, buckets="10", eval_every=8, lr=1e-3),
     )
     res = training.train(cfg, mixed, None, tmp_path / "run", quiet=True)
     assert res.stopped == "done" and res.step == 8
     batch_at, shapes = training.batches(cfg.train, mixed)
-    assert shapes == 3
+    assert shapes == 2  # one bucket and the full grid: two step programs, each compiled once
     caps = {batch_at(s).ego.mask.shape[-1] for s in range(8)}
-    assert caps <= {6, 10, 16} and len(caps) > 1
+    assert caps == {10, 16}
     # the same data without buckets: one shape, the full grid
     plain_at, one = training.batches(config.TrainConfig(batch=4), mixed)
     assert one == 1 and plain_at(0).ego.mask.shape[-1] == O

@@ -2,10 +2,11 @@
 
 Two processes (one CPU device each) meet through `jax.distributed.initialize` at a
 localhost coordinator (the CLI's `train.init_distributed`) and train a tiny model on a
-tiny synthetic dataset into one shared run folder; a third, single process with two CPU
-devices trains the same run. The two processes must end with identical losses and
-params, equal to the single process's to float tolerance, and only process 0 may write
-the run folder. The whole command (`python -m acoid_jax.train --distributed`, final
+tiny synthetic dataset into one shared run folder; a third, single process, the training
+command on two host devices (`python -m acoid_jax.train --host-devices 2`), trains the
+same run and reports on it. The two processes must end with identical losses and params,
+equal to the single process's to float tolerance, and only process 0 may write the run
+folder. The whole command (`python -m acoid_jax.train --distributed`, final
 report included) is the slow test. Bad flag combinations are user errors (exit 2).
 """
 
@@ -35,13 +36,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env(devices: int, cache) -> dict:
+def _env(devices: int | None, cache) -> dict:
+    """The environment of a process with `devices` CPU devices (None: the command's own
+    --host-devices decides)."""
     env = dict(os.environ)
-    env.update(
-        JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-        ACOID_JAX_CACHE=str(cache),
-    )
+    env.update(JAX_PLATFORMS="cpu", ACOID_JAX_CACHE=str(cache))
+    env.pop("XLA_FLAGS", None)
+    if devices is not None:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     return env
 
 
@@ -74,8 +76,8 @@ def dataset(tmp_path_factory):
     kw = dict(window=3, slots=6, feat_dim=8)
     splits = {
         "train": data.synthetic_pairs(32, seed=0, **kw),
-        "val": data.synthetic_pairs(8, seed=1, **kw),
-        "test": data.synthetic_pairs(8, seed=2, **kw),
+        "val": data.synthetic_pairs(13, seed=1, **kw),  # odd: not a multiple of 2 devices
+        "test": data.synthetic_pairs(9, seed=2, **kw),
     }
     dcfg = config.DataConfig(window=3, slots=6, features="appearance")
     data.write_dataset(root / "ds", splits, dcfg, "synthetic")
@@ -103,7 +105,9 @@ print(json.dumps(dict(devices=jax.device_count(), procs=jax.process_count(),
 
 def test_two_processes_agree_with_one(dataset, tmp_path):
     """Two processes of one device each = one process of two devices (the same sharded
-    step, so the same per-device batch): identical losses, params to float noise."""
+    step, so the same per-device batch): identical losses, params to float noise. The one
+    process is the training command on two host devices, which also reports on the run
+    (its validation and test splits are odd: not a multiple of the devices)."""
     ds, port, overrides = dataset / "ds", _free_port(), json.dumps(CFG)
 
     def cmd(pid, n, run, dump):
@@ -111,26 +115,35 @@ def test_two_processes_agree_with_one(dataset, tmp_path):
         return [sys.executable, "-c", SCRIPT, *map(str, args)]
 
     cmds = [cmd(i, 2, "run", f"params{i}.npz") for i in range(2)]
-    cmds.append(cmd(0, 1, "ref", "params_ref.npz"))
-    envs = [_env(1, dataset / "xla")] * 2 + [_env(2, dataset / "xla")]
-    outs = [json.loads(out.strip().splitlines()[-1]) for out in _wait(_start(cmds, envs))]
-    assert [(o["devices"], o["procs"], o["step"]) for o in outs] == [
-        (2, 2, STEPS),
-        (2, 2, STEPS),
-        (2, 1, STEPS),
-    ]
+    cmds.append(
+        [sys.executable, "-m", "acoid_jax.train", "--data", str(ds), "--out", str(tmp_path / "ref")]
+        + [*CFG, "--data.features", "appearance", "--host-devices", "2", "--quiet"]
+    )
+    envs = [_env(1, dataset / "xla")] * 2 + [_env(None, dataset / "xla")]
+    *printed, report = _wait(_start(cmds, envs))
+    outs = [json.loads(out.strip().splitlines()[-1]) for out in printed]
+    assert [(o["devices"], o["procs"], o["step"]) for o in outs] == [(2, 2, STEPS)] * 2
+    assert "devices: 2 x cpu" in report
+    assert f"trained {STEPS} steps (done)" in report and "| trained model |" in report
     assert outs[0]["losses"] == outs[1]["losses"]  # the two processes agree exactly
-    np.testing.assert_allclose(outs[0]["losses"], outs[2]["losses"], rtol=1e-6, atol=1e-7)
-    got = [np.load(tmp_path / f) for f in ("params0.npz", "params1.npz", "params_ref.npz")]
-    assert len(got[2].files) == len(got[0].files) > 0
-    for name in got[2].files:
+    ref = [json.loads(r) for r in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in ref] == list(range(1, STEPS + 1))
+    np.testing.assert_allclose(outs[0]["losses"], [r["loss"] for r in ref], rtol=1e-6, atol=1e-7)
+    got = [np.load(tmp_path / f) for f in ("params0.npz", "params1.npz")]
+    assert len(got[0].files) == len(got[1].files) > 0
+    for name in got[0].files:
         np.testing.assert_array_equal(got[0][name], got[1][name])
-        np.testing.assert_allclose(got[0][name], got[2][name], rtol=1e-5, atol=1e-6)
     # process 0 alone writes the run folder: every step's row once, its checkpoint
     rows = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in rows] == list(range(1, STEPS + 1))
-    _, meta = checkpoint.read(tmp_path / "run" / train.CHECKPOINT)
+    two, meta = checkpoint.read(tmp_path / "run" / train.CHECKPOINT)
+    one, _ = checkpoint.read(tmp_path / "ref" / train.CHECKPOINT)
     assert meta["step"] == STEPS
+    params = sorted(k for k in one if k.startswith("params/"))
+    assert params and params == sorted(k for k in two if k.startswith("params/"))
+    assert len(params) == len(got[0].files)
+    for name in params:
+        np.testing.assert_allclose(two[name], one[name], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -49,6 +49,9 @@ _SHARE = {
     pol: jax.jit(lambda p, b, k, pol=pol: share(p, b, policy=pol, key=k))
     for pol in ("ours", "ours_ne", "random")
 }
+# `share` compiled once per setting, for the tests that call it in loops (op by op, each
+# call dispatches hundreds of small programs)
+_jit_share = jax.jit(share, static_argnames=("policy", "k_max", "lam", "resend_z", "pos_floats"))
 
 
 @settings(max_examples=25, deadline=None)
@@ -154,7 +157,7 @@ def test_ours_ne_uses_node_term_after_first_round():
     nearest_ego = {0: 1, 1: 0, 2: 0, 3: 0}
     firsts = set()
     for seed in range(12):
-        res = share(
+        res = _jit_share(
             _hand_pair(),
             constant_budgets(1, 2, k_max=4),
             policy="ours_ne",
@@ -206,7 +209,7 @@ def test_bytes_rule_nodes_carry_positions(resend_z, pos_floats):
     for seed in range(3):
         pair = _random_pair(seed)
         budgets = jnp.asarray([2, 0, 3, 1])
-        res = share(pair, budgets, policy="ours", resend_z=resend_z, pos_floats=pos_floats)
+        res = _jit_share(pair, budgets, policy="ours", resend_z=resend_z, pos_floats=pos_floats)
         sent = np.cumsum(np.asarray(res.count_col) + np.asarray(res.count_ego))
         n_z = 2 + (np.arange(1, R + 1) if resend_z else 0)
         np.testing.assert_array_equal(res.bytes_sent, n_z * z + sent * node)
@@ -220,7 +223,7 @@ def test_bytes_rule_nodes_carry_positions(resend_z, pos_floats):
             frame = overhead + n_nodes * node6 + extra
             tr = budgets_from_bandwidth([10.0 * frame], fps=10, dim=6, rounds=3, k_max=2, **kw)
             assert tr.budgets.sum() == n_nodes
-            used = int(share(_hand_pair(), tr.budgets[0], **kw).bytes_sent[-1])
+            used = int(_jit_share(_hand_pair(), tr.budgets[0], **kw).bytes_sent[-1])
             assert used <= frame < used + node6
 
 

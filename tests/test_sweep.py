@@ -102,12 +102,14 @@ def test_vmapped_sweep_equals_python_loop(policy, kw):
 
 def test_pair_batched_map_equals_vmap():
     pairs = embeddings_from_arrays(**_random_arrays(1))
-    a = sweep_embeddings(pairs, jnp.asarray([1, 2]), 3, "random", jax.random.key(0), 0.2)
-    b = sweep_embeddings(
-        pairs, jnp.asarray([1, 2]), 3, "random", jax.random.key(0), 0.2, pair_batch=4
-    )
-    for x, y in zip(a.metrics, b.metrics, strict=True):
+    # compiled (op by op, the vmapped sweep dispatches hundreds of small programs)
+    sweep = jax.jit(sweep_embeddings, static_argnums=(2, 3), static_argnames=("pair_batch",))
+    a = sweep(pairs, jnp.asarray([1, 2]), 3, "random", jax.random.key(0), 0.2)
+    b = sweep(pairs, jnp.asarray([1, 2]), 3, "random", jax.random.key(0), 0.2, pair_batch=4)
+    for x, y in zip(a.totals, b.totals, strict=True):  # the same counts: the same decisions
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for x, y in zip(a.metrics, b.metrics, strict=True):  # their ratios, fused otherwise
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
 
 
 def _fewest_nodes_for_full_recall(res):

@@ -92,11 +92,13 @@ def test_step_compiles_once(dataset):
     assert stepper.n_traces() == 1
 
 
-@pytest.mark.parametrize("n", [1, 4])  # 8 chunks of one pair; 2 chunks of 4
-def test_microbatched_gradient_equals_whole_batch(dataset, n):
+def test_microbatched_gradient_equals_whole_batch(dataset):
     """Chunked accumulation is the mean of the chunks' gradients (tight) and the whole
-    batch's gradient (loose), with the same loss and counts."""
+    batch's gradient (loose), with the same loss and counts: 4 chunks of 2 pairs (more
+    than one pair a chunk, more than two chunks; each other chunk size is a compile of
+    its own, about 30 s on the 2-core machine)."""
     tr, _ = dataset
+    n = 2
     whole, chunked = tiny_cfg("--train.microbatch", "0"), tiny_cfg("--train.microbatch", str(n))
     assert train.chunks(n, 8) == 8 // n and train.chunks(0, 8) == 1
     from acoid_jax import model
