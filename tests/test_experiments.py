@@ -1,5 +1,10 @@
 """The experiment scripts run end to end (tiny sizes; the full quick runs are slow), as
-thin scripts: no sys.path edits, nothing run at import, their sizes config values."""
+thin scripts: no sys.path edits, nothing run at import, their sizes config values.
+
+The smoke tests call each script's `main` in this process (`_scripts.call`) on one work
+folder (`work`): the first one simulates the tiny normal-1 runs and builds the dataset,
+the others find them cached, as a user's second experiment does, and the programs one
+script compiled serve the next."""
 
 import importlib.util
 import subprocess
@@ -7,32 +12,28 @@ import sys
 
 import numpy as np
 import pytest
-from _scripts import ROOT, rows, run
+from _scripts import ROOT, call, rows, run
 
 from acoid_jax import config
 
 SCRIPTS = sorted((ROOT / "experiments").glob("*.py"))
 
 
-def test_table1_smoke(tmp_path):
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """The smoke tests' shared --work folder: logs, datasets and run folders."""
+    return tmp_path_factory.mktemp("work")
+
+
+def test_table1_smoke(work, tmp_path, monkeypatch, capsys):
     """A smaller smoke version of `table1.py --quick`: one scenario, three methods."""
-    run(
+    call(
         "table1.py",
-        "--quick",
-        "--scenarios",
-        "normal-1",
-        "--methods",
-        "ours,ours_ne,gcn_gm",
-        "--seconds",
-        "6",
-        "--steps",
-        "3",
-        "--baseline-steps",
-        "3",
-        "--work",
-        str(tmp_path / "w"),
-        "--out",
-        str(tmp_path / "r"),
+        *("--quick", "--scenarios", "normal-1", "--methods", "ours,ours_ne,gcn_gm"),
+        *("--seconds", "6", "--steps", "3", "--baseline-steps", "3"),
+        *("--work", work, "--out", tmp_path / "r"),
+        monkeypatch=monkeypatch,
+        capsys=capsys,
     )
     got = rows(tmp_path / "r" / "table1-quick.csv")
     refs = ["ref_appearance", "ref_appearance_mean"]
@@ -98,25 +99,17 @@ def test_figures_quick(tmp_path):
     }
 
 
-def test_val_study_smoke(tmp_path):
+def test_val_study_smoke(work, tmp_path, monkeypatch, capsys):
     """Variants are scored on the validation run, one row per variant and seed."""
-    out = run(
+    common = ("--quick", "--scenario", "normal-1", "--seeds", "0", "--seconds", "6")
+    common += ("--steps", "3", "--work", work, "--out", tmp_path / "r")
+    out = call(
         "val_study.py",
-        "--quick",
-        "--scenario",
-        "normal-1",
-        "--seeds",
-        "0",
-        "--seconds",
-        "6",
-        "--steps",
-        "3",
-        "--work",
-        str(tmp_path / "w"),
-        "--out",
-        str(tmp_path / "r"),
+        *common,
         "base=",
         "short=--train.steps 2",  # the model of base: its step programs again
+        monkeypatch=monkeypatch,
+        capsys=capsys,
     )
     got = rows(tmp_path / "r" / "val_study-normal-1.csv")
     assert [(r["variant"], r["overrides"]) for r in got] == [
@@ -127,13 +120,14 @@ def test_val_study_smoke(tmp_path):
         assert 0.0 <= float(r["ours_f1"]) <= 1.0 and 0.0 <= float(r["ours_ne_f1"]) <= 1.0
     assert '"variant": "short"' in out
     # a baseline's variants are settings of its Config, BDGM's rejection chosen on val
-    out = run(
+    out = call(
         "val_study.py",
-        *("--quick", "--scenario", "normal-1", "--seeds", "0", "--seconds", "6"),
-        *("--steps", "3", "--method", "bdgm", "--tag", "bdgm"),
-        *("--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
+        *common,
+        *("--method", "bdgm", "--tag", "bdgm"),
         "base=",
         "pyg=init=pyg",  # other initial params, the model of base
+        monkeypatch=monkeypatch,
+        capsys=capsys,
     )
     got = rows(tmp_path / "r" / "val_study-bdgm.csv")
     assert [r["variant"] for r in got] == ["base", "pyg"]
@@ -159,14 +153,16 @@ def test_val_study_baseline_settings_are_typed_by_the_config(monkeypatch):
             V.baseline_options("bdgm", [bad])
 
 
-def test_learning_curve_of_a_baseline(tmp_path):
+def test_learning_curve_of_a_baseline(work, tmp_path, monkeypatch, capsys):
     """A baseline's validation node accuracy every --eval-every steps, beside the
     learning-free references."""
-    run(
+    call(
         "learning_curve.py",
         *("--quick", "--scenarios", "normal-1", "--seconds", "6", "--method", "gcn_gm"),
         *("--baseline-steps", "4", "--eval-every", "2", "--tag", "lc"),
-        *("--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")),
+        *("--work", work, "--out", tmp_path / "r"),
+        monkeypatch=monkeypatch,
+        capsys=capsys,
     )
     got = rows(tmp_path / "r" / "learning_curve-lc.csv")
     assert [(r["step"], r["what"]) for r in got[:2]] == [("2", "gcn_gm"), ("4", "gcn_gm")]
@@ -408,3 +404,33 @@ def test_fig4_bandwidth_seeds_resume_and_mean(tmp_path, monkeypatch):
     scored.clear()
     assert F.main(["--max-budget", "2", "--max-rounds", "2", "--seeds", "0,1", *where]) == 0
     assert [s for s, _ in scored] == [0, 1]
+
+
+POSE_ARGS = ("--scenarios", "normal-1", "--seeds", "0", "--seconds", "6", "--steps", "3")
+
+
+def test_pose_noise_smoke(work, tmp_path, monkeypatch, capsys):
+    """`pose_noise.py --quick` at tiny sizes: the test run simulated again at other noise
+    levels keeps its traffic (same pairs at pose noise 0) and changes what is detected
+    (more current-frame nodes without misses); a second call recomputes nothing."""
+    args = [*POSE_ARGS, "--pose-noise", "0,1", "--detection-noise", "0"]
+    args += ["--work", work, "--out", tmp_path / "r"]
+    call("pose_noise.py", "--quick", *args, monkeypatch=monkeypatch, capsys=capsys)
+    got = rows(tmp_path / "r" / "pose_noise-quick.csv")
+    cells = {(r["axis"], float(r["level"]), r["method"]): r for r in got}
+    assert len(got) == len(cells) == 6  # 3 (axis, level) x ours, random_sharing
+    for r in got:
+        assert 0.0 <= float(r["success_rate"]) <= 1.0 and int(r["pairs"]) > 0
+    clean, exact, perfect = (cells[k + ("ours",)] for k in
+                             (("pose", 1.0), ("pose", 0.0), ("detection", 0.0)))  # fmt: skip
+    assert exact["pairs"] == clean["pairs"]  # the same traffic, other positions
+    assert float(perfect["nodes_per_pair"]) > float(clean["nodes_per_pair"])
+    noisy = sorted(p.name for p in (work / "logs").glob("*-[pd]n*.mcap"))
+    test = "normal-1-s2-6s-camera-10hz"  # --quick: run 0 trains, 1 validates, 2 tests
+    assert noisy == [f"{test}-dn0.mcap", f"{test}-pn0.mcap"]  # level 1: the test run itself
+    md = (tmp_path / "r" / "pose_noise-quick.md").read_text()
+    assert "## normal-1: pose noise" in md and "| ours / random |" in md
+    if importlib.util.find_spec("matplotlib"):  # the plot extra
+        assert (tmp_path / "r" / "pose_noise-quick.png").stat().st_size > 0
+    printed = call("pose_noise.py", "--quick", *args, monkeypatch=monkeypatch, capsys=capsys)
+    assert "simulating" not in printed and rows(tmp_path / "r" / "pose_noise-quick.csv") == got

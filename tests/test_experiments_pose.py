@@ -1,5 +1,5 @@
-"""experiments/pose.py and experiments/pose_noise.py end to end (tiny sizes), in a file of
-their own so that the suite's workers share the experiment scripts' tests."""
+"""experiments/pose.py end to end (tiny sizes), in a subprocess as a user runs it
+(pose_noise.py's smoke test shares test_experiments' work folder)."""
 
 import csv
 import importlib.util
@@ -67,30 +67,3 @@ def test_pose_smoke(tmp_path):
     again = rows(tmp_path / "r" / "again.csv")
     keep = ("method", "success_rate", "f1", "tau", "corr_per_pair")
     assert [{k: r[k] for k in keep} for r in again] == [{k: r[k] for k in keep} for r in got]
-
-
-def test_pose_noise_smoke(tmp_path):
-    """`pose_noise.py --quick` at tiny sizes: the test run simulated again at other noise
-    levels keeps its traffic (same pairs at pose noise 0) and changes what is detected
-    (more current-frame nodes without misses); a second call recomputes nothing."""
-    args = [*POSE_ARGS, "--pose-noise", "0,1", "--detection-noise", "0"]
-    args += ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r")]
-    run("pose_noise.py", "--quick", *args)
-    got = rows(tmp_path / "r" / "pose_noise-quick.csv")
-    cells = {(r["axis"], float(r["level"]), r["method"]): r for r in got}
-    assert len(got) == len(cells) == 6  # 3 (axis, level) x ours, random_sharing
-    for r in got:
-        assert 0.0 <= float(r["success_rate"]) <= 1.0 and int(r["pairs"]) > 0
-    clean, exact, perfect = (cells[k + ("ours",)] for k in
-                             (("pose", 1.0), ("pose", 0.0), ("detection", 0.0)))  # fmt: skip
-    assert exact["pairs"] == clean["pairs"]  # the same traffic, other positions
-    assert float(perfect["nodes_per_pair"]) > float(clean["nodes_per_pair"])
-    noisy = sorted(p.name for p in (tmp_path / "w" / "logs").glob("*-[pd]n*.mcap"))
-    test = "normal-1-s2-6s-camera-10hz"  # --quick: run 0 trains, 1 validates, 2 tests
-    assert noisy == [f"{test}-dn0.mcap", f"{test}-pn0.mcap"]  # level 1: the test run itself
-    md = (tmp_path / "r" / "pose_noise-quick.md").read_text()
-    assert "## normal-1: pose noise" in md and "| ours / random |" in md
-    if importlib.util.find_spec("matplotlib"):  # the plot extra
-        assert (tmp_path / "r" / "pose_noise-quick.png").stat().st_size > 0
-    printed = run("pose_noise.py", "--quick", *args)
-    assert "simulating" not in printed and rows(tmp_path / "r" / "pose_noise-quick.csv") == got
