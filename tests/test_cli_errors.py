@@ -124,8 +124,10 @@ def test_train_cli_bad_input_in_a_process(args, needle, tmp_path, run_dir):
 
 
 @pytest.mark.parametrize("args, needle", CAUSES[:4] + CAUSES[6:8] + CAUSES[-3:-1])
-def test_config_cli_bad_input(args, needle, tmp_path):
-    res = run_cli("acoid_jax.config", *_expand(args, tmp_path), cwd=tmp_path)
+def test_config_cli_bad_input(args, needle, tmp_path, capsys, monkeypatch):
+    # in this process: tests/test_config.py runs `python -m acoid_jax.config` itself
+    res = run_main(C.main, *_expand(args, tmp_path), cwd=tmp_path, capsys=capsys,
+                   monkeypatch=monkeypatch)  # fmt: skip
     assert_user_error(res, needle)
 
 

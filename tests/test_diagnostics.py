@@ -209,10 +209,10 @@ def test_match_contrast_by_hand():
     assert got["contrast"] == pytest.approx(1.0 / others.std())
 
 
-def test_auc_ceiling_script_scores_a_finished_run(tmp_path):
+def test_auc_ceiling_script_scores_a_finished_run(tmp_path, monkeypatch, capsys):
     """experiments/auc_ceiling.py loads a finished run and a dataset's split and writes
     one row per seed (its "z" column is the run's own retrieval AUC) and the reference's."""
-    from _scripts import rows, run
+    from _scripts import call, rows
 
     from acoid_jax import eval_inputs
     from acoid_jax.embedding import embed_split
@@ -231,9 +231,9 @@ def test_auc_ceiling_script_scores_a_finished_run(tmp_path):
     folder = tmp_path / "w" / "runs" / "tag" / "normal-1-s4"
     train.train(cfg, splits["train"], None, folder, quiet=True)
     out = tmp_path / "r"
-    run("auc_ceiling.py", "--data", f"normal-1={tmp_path / 'ds'}", "--runs", "tag",
-        "--work", str(tmp_path / "w"), "--out", str(out), "--scenarios", "normal-1",
-        "--seeds", "4", "--tag", "t")  # fmt: skip
+    call("auc_ceiling.py", "--data", f"normal-1={tmp_path / 'ds'}", "--runs", "tag",
+         "--work", tmp_path / "w", "--out", out, "--scenarios", "normal-1",
+         "--seeds", "4", "--tag", "t", monkeypatch=monkeypatch, capsys=capsys)  # fmt: skip
     got = rows(out / "t.csv")
     assert [(r["model"], r["seed"]) for r in got] == [("ref_appearance_mean", ""), ("ours", "4")]
     params, saved, _ = eval_inputs.load_checkpoint(folder)

@@ -227,39 +227,43 @@ def test_sharded_step_equals_single_device():
     assert "sharded ok" in out.stdout
 
 
-def run_cli(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "acoid_jax.train", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-    )
+@pytest.fixture
+def main_in_process(monkeypatch, capsys):
+    """`python -m acoid_jax.train ARGS` as `train.main` in this process (the exit status
+    and stderr a user sees; tests/test_cli_errors.py runs a few in a real process)."""
+    monkeypatch.setenv("ACOID_JAX_CACHE", "off")  # leave the suite's compile cache alone
+
+    def run(*args):
+        code = train.main(list(args))
+        got = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, got.out, got.err)
+
+    return run
 
 
-def test_cli_bad_key_exits_2():
-    out = run_cli("--train.stepz", "3")
+def test_cli_bad_key_exits_2(main_in_process):
+    out = main_in_process("--train.stepz", "3")
     assert out.returncode == 2 and "unknown key 'train.stepz'" in out.stderr
     assert "Traceback" not in out.stderr
 
 
-def test_cli_missing_data_exits_2(tmp_path):
-    out = run_cli("--data", str(tmp_path / "nope"), "--quiet")
+def test_cli_missing_data_exits_2(main_in_process, tmp_path):
+    out = main_in_process("--data", str(tmp_path / "nope"), "--quiet")
     assert out.returncode == 2 and "no dataset at" in out.stderr
     assert "Traceback" not in out.stderr
 
 
-def test_cli_corrupt_cache_exits_2(dataset, tmp_path):
+def test_cli_corrupt_cache_exits_2(main_in_process, dataset, tmp_path):
     tr, va = dataset
     folder = tmp_path / "ds"
     data.write_dataset(folder, {"train": tr, "val": va, "test": va}, C.DataConfig(), "synthetic")
     blob = (folder / "train.npz").read_bytes()
     (folder / "train.npz").write_bytes(blob[: len(blob) // 2])
-    out = run_cli("--data", str(folder), "--quiet", "--out", str(tmp_path / "run"))
+    out = main_in_process("--data", str(folder), "--quiet", "--out", str(tmp_path / "run"))
     assert out.returncode == 2, out.stderr[-2000:]
     assert "train.npz is corrupt" in out.stderr and "Traceback" not in out.stderr
     (folder / "manifest.json").write_text("{not json")
-    out = run_cli("--data", str(folder), "--quiet", "--out", str(tmp_path / "run"))
+    out = main_in_process("--data", str(folder), "--quiet", "--out", str(tmp_path / "run"))
     assert out.returncode == 2 and "manifest" in out.stderr and "corrupt" in out.stderr
 
 
