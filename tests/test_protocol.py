@@ -126,11 +126,14 @@ def test_traced_arguments_give_the_results_of_baked_in_constants(pairs):
         preds.append(int(np.asarray(got.pred)[:, -1].sum()))
     assert preds[0] > preds[1]  # the boundary is exercised: prob == τ is a prediction
 
-    held = jax.vmap(
-        lambda p, k: sharing.share(
-            protocol._stub_embeddings(p), jnp.asarray(budgets), policy="random", key=k, k_max=k_max
+    held = jax.jit(  # compiled: op by op, a vmapped exchange is hundreds of small programs
+        jax.vmap(
+            lambda p, k: sharing.share(
+                protocol._stub_embeddings(p), jnp.asarray(budgets), policy="random", key=k,
+                k_max=k_max,
+            )
         )
-    )(pairs, jax.random.split(jax.random.key(5), n))
+    )(pairs, jax.random.split(jax.random.key(5), n))  # fmt: skip
     ref = baked(lambda p, k, r: protocol.counts_given_sent(mod, params, cfg, p, r, k, edge))
     met, got = protocol.evaluate(mod, params, cfg, pairs, budgets, edge, batch=n, sent=held)
     _assert_same(got, ref(pairs, keys, held))
