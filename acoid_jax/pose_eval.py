@@ -208,11 +208,27 @@ def pose_embeddings(
     return jax.lax.map(per_pair, (pairs, inputs, keys), batch_size=pair_batch)
 
 
+def split_ransac(options: PoseOptions) -> tuple[PoseOptions, jax.Array, jax.Array]:
+    """(`options` with RANSAC's inlier threshold and minimum inlier count at the defaults,
+    the two as traced scalars): a program keyed by the first serves every setting (a
+    validation study sweeps them; `ransac_2d` takes both as arrays)."""
+    default = PoseOptions()
+    static = options._replace(inlier_m=default.inlier_m, min_inliers=default.min_inliers)
+    return static, jnp.float32(options.inlier_m), jnp.int32(options.min_inliers)
+
+
+def with_ransac(static: PoseOptions, inlier_m, min_inliers) -> PoseOptions:
+    """`static` with the (traced) RANSAC settings put back, inside a program."""
+    return static._replace(inlier_m=inlier_m, min_inliers=min_inliers)
+
+
 @functools.lru_cache(maxsize=32)
 def _program(policy: str, k_max, lam: float, options: PoseOptions, pair_batch, match_items):
+    """jit of `pose_embeddings`: fn(pairs, inputs, budgets, key, tau, inlier_m, min_inliers),
+    `options` (RANSAC's two settings aside, `split_ransac`) closed over."""
     kw = dict(match_items)
 
-    def run(pairs, inputs, budgets, key, tau):
+    def run(pairs, inputs, budgets, key, tau, inlier_m, min_inliers):
         tracing.count(("pose", policy, options))
         return pose_embeddings(
             pairs,
@@ -223,7 +239,7 @@ def _program(policy: str, k_max, lam: float, options: PoseOptions, pair_batch, m
             tau,
             k_max=k_max,
             lam=lam,
-            options=options,
+            options=with_ransac(options, inlier_m, min_inliers),
             pair_batch=pair_batch,
             **kw,
         )
@@ -267,7 +283,8 @@ def pose_grid(
 
     data: the PairData the embeddings `pairs` were computed from (or its `pose_inputs`);
     budgets: [B_k] k per round or [B_k, R]; the random policies use `key(seed)` split per
-    pair, as `evaluate` does. One compiled program per shape (budgets, τ traced).
+    pair, as `evaluate` does. One compiled program per shape (budgets, τ and RANSAC's
+    inlier threshold and minimum count traced).
     """
     inputs = data if isinstance(data, PoseInputs) else pose_inputs(data)
     _check(pairs, inputs)
@@ -275,8 +292,10 @@ def pose_grid(
     b = np.broadcast_to(b[:, None], (b.shape[0], rounds)) if b.ndim == 1 else b
     if b.shape[1] != rounds:
         raise ValueError(f"budgets have {b.shape[1]} rounds, expected {rounds}")
-    fn = _program(policy, k_max, float(lam), options, pair_batch, tuple(sorted(match_kw.items())))
-    out = fn(pairs, inputs, jnp.asarray(b), jax.random.key(seed), jnp.float32(tau))
+    static, inlier_m, min_inliers = split_ransac(options)
+    fn = _program(policy, k_max, float(lam), static, pair_batch, tuple(sorted(match_kw.items())))
+    out = fn(pairs, inputs, jnp.asarray(b), jax.random.key(seed), jnp.float32(tau), inlier_m,
+             min_inliers)  # fmt: skip
     out = jax.tree.map(np.asarray, out)  # [P, B_k, R]
     shape = b.shape
     stats = np.full((4, *shape), np.nan)

@@ -85,6 +85,17 @@ def parse(argv):
     )
     p.add_argument("--baseline-runs", default=None, help="the baselines' (default: --runs)")
     p.add_argument(
+        "--split",
+        default="test",
+        choices=("test", "val"),
+        help="the split scored (τ is chosen on val either way); val for choosing the "
+        "RANSAC settings (experiments/pose_ransac.py)",
+    )
+    p.add_argument("--inlier-m", type=float, default=pose_eval.PoseOptions().inlier_m,
+                   help="RANSAC inlier threshold, metres")  # fmt: skip
+    p.add_argument("--min-inliers", type=int, default=pose_eval.PoseOptions().min_inliers,
+                   help="fewer RANSAC inliers: no estimate")  # fmt: skip
+    p.add_argument(
         "--sweep-k",
         default="",
         help="also pose success at these k per round (e.g. 1,2,8), same τ: after R rounds "
@@ -178,12 +189,33 @@ def _context(score: pipeline.Score, t0: float) -> dict:
     }
 
 
+def options(args) -> pose_eval.PoseOptions:
+    """The RANSAC settings of the command line (the defaults where a script has none; the
+    success test stays the default's)."""
+    default = pose_eval.PoseOptions()
+    inlier_m = getattr(args, "inlier_m", default.inlier_m)
+    min_inliers = getattr(args, "min_inliers", default.min_inliers)
+    if not inlier_m > 0 or min_inliers < 2:
+        raise SystemExit(f"--inlier-m {inlier_m} must be > 0 and --min-inliers {min_inliers} >= 2")
+    return default._replace(inlier_m=float(inlier_m), min_inliers=int(min_inliers))
+
+
 def ours_rows(
-    cfg, splits, out: Path, seed: int, methods, ks=(), log=print, require_run: bool = False
+    cfg,
+    splits,
+    out: Path,
+    seed: int,
+    methods,
+    ks=(),
+    log=print,
+    require_run: bool = False,
+    split: str = "test",
+    opts: pose_eval.PoseOptions = pose_eval.PoseOptions(),
 ) -> dict[str, dict]:
     """Train ours (`require_run`: load the finished run in `out`, or stop); {method: row}
     for ours / ours_ne (one τ, chosen with policy "ours") and random_sharing (its own τ,
-    chosen with policy "random"); `ks`: the bandwidth sweep."""
+    chosen with policy "random"), scored on `split` with the RANSAC settings `opts`;
+    `ks`: the bandwidth sweep."""
     t0 = time.perf_counter()
     if require_run:
         why = run_folders.ours_status(out, config_lib.update(cfg, "train", "seed", seed),
@@ -191,7 +223,7 @@ def ours_rows(
         if why:
             raise SystemExit(f"--runs: {why} (it would be retrained there)")
     ours = pipeline.fit("ours", cfg, splits, seed=seed, out=out)
-    emb = pipeline.embed(ours, cfg, splits, ["val", "test"])
+    emb = pipeline.embed(ours, cfg, splits, sorted({"val", split}))
     log(f"    ours (seed {seed}): trained in {time.perf_counter() - t0:.0f} s")
     taus = {"ours": pipeline.choose_tau(emb, cfg, seed=seed)}
     rand_cfg = config_lib.update(cfg, "sharing", "policy", "random")
@@ -206,12 +238,13 @@ def ours_rows(
             taus["random"] = pipeline.choose_tau(emb, rand_cfg, seed=seed)
         tau = taus["random" if pol == "random" else "ours"]
         g = pose_eval.pose_grid(
-            splits["test"], emb.pairs["test"], grid, len(budgets), pol, tau.value,
-            seed=seed, k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, pair_batch=64, **match_kw,
+            splits[split], emb.pairs[split], grid, len(budgets), pol, tau.value, seed=seed,
+            k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, pair_batch=64, options=opts,
+            **match_kw,
         )  # fmt: skip
-        score = pipeline.score(emb, cfg, policy=pol, seed=seed, tau=tau)
+        score = pipeline.score(emb, cfg, policy=pol, split=split, seed=seed, tau=tau)
         extra = _context(score, t1) | (_sweep(g, ks) if ks else {})
-        rows[name] = row_from_metrics(bpose.metrics_from_grid(g), extra)
+        rows[name] = row_from_metrics(bpose.metrics_from_grid(g, opts), extra)
         log(f"    {name}: pose success {rows[name]['success_rate']:.3f} (tau {tau.value:.3f})")
     return rows
 
@@ -220,19 +253,20 @@ def baseline_row(
     name: str, cfg, splits, seed: int, args, ks=(), log=print, out: Path | None = None
 ) -> dict:
     """Train baseline `name` (into the run folder `out`, where a finished run of the same
-    settings is loaded instead), choose τ on val, pose and fusion on the test split (and
-    the bandwidth sweep over `ks`)."""
+    settings is loaded instead), choose τ on val, pose and fusion on `args.split` with
+    the RANSAC settings of `args` (and the bandwidth sweep over `ks`)."""
     t0 = time.perf_counter()
+    split, opts = getattr(args, "split", "test"), options(args)
     b = pipeline.fit(name, cfg, splits, seed=seed, out=out, **C.fit_options(args))
     tau = pipeline.choose_tau(b, cfg, splits, seed=seed)
     budgets = pipeline.operating_point(cfg)
     g = bpose.pose_grid(
-        b.module, b.params, b.cfg, splits["test"], _grid(budgets, ks), len(budgets), tau.value,
-        seed=seed, k_max=cfg.sharing.k_max,
+        b.module, b.params, b.cfg, splits[split], _grid(budgets, ks), len(budgets), tau.value,
+        seed=seed, k_max=cfg.sharing.k_max, options=opts,
     )  # fmt: skip
-    score = pipeline.score(b, cfg, splits, seed=seed, tau=tau)
+    score = pipeline.score(b, cfg, splits, split=split, seed=seed, tau=tau)
     extra = _context(score, t0) | (_sweep(g, ks) if ks else {})
-    row = row_from_metrics(bpose.metrics_from_grid(g), extra)
+    row = row_from_metrics(bpose.metrics_from_grid(g, opts), extra)
     log(f"    {name} (seed {seed}): {row['seconds']:.0f} s, pose success {row['success_rate']:.3f}")
     return row
 
@@ -362,10 +396,12 @@ def main(argv=None) -> int:
             f"{(time.perf_counter() - t0) / 60:.1f} min ({computed[0]} rows computed, the rest "
             f"kept from the CSV); every row's own time summed (the `seconds` column; ours' "
             f"training counted in its first row): {_total_minutes(rows):.1f} min; sizes: "
-            f"{sizes}. Collaborator -> ego, "
-            f"k = 4 nodes per round, R = 3 rounds, after the last round; success = translation "
-            "error < 1 m and yaw error < 5° (no estimate = failure); medians over the pairs "
-            "with an estimate; mean ± std over training seeds; fusion counts per test pair."
+            f"{sizes}. Scored on the {args.split} split. Collaborator -> ego, "
+            f"k = 4 nodes per round, R = 3 rounds, after the last round; RANSAC inliers within "
+            f"{args.inlier_m:g} m, at least {args.min_inliers} (else no estimate); success = "
+            "translation error < 1 m and yaw error < 5° (no estimate = failure); medians over "
+            "the pairs with an estimate; mean ± std over training seeds; fusion counts per "
+            "scored pair."
         )
         write(out, tag, rows, methods, note)
 
@@ -385,7 +421,8 @@ def main(argv=None) -> int:
             mine = [m for m, s in todo if s == seed]
             if set(mine) & set(OURS):
                 run = runs / f"{scen}-s{seed}"
-                got = ours_rows(cfg, splits, run, seed, mine, ks, require_run=bool(args.runs))
+                got = ours_rows(cfg, splits, run, seed, mine, ks, require_run=bool(args.runs),
+                                split=args.split, opts=options(args))  # fmt: skip
                 for name, r in got.items():
                     rows.append({"scenario": scen, "method": name, "seed": seed, **r})
                     computed[0] += 1

@@ -47,6 +47,9 @@ def call(script, *args, monkeypatch, capsys) -> str:
     would change its threshold for every later test of the worker)."""
     module = load(script, monkeypatch)
     monkeypatch.setattr(cli, "enable_compile_cache", lambda: None)
+    if capsys is None:  # a module-scoped fixture: pytest captures what it prints
+        assert module.main([str(a) for a in args]) == 0
+        return ""
     capsys.readouterr()  # what earlier code printed is not this script's
     rc = module.main([str(a) for a in args])
     out = capsys.readouterr()

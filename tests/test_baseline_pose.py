@@ -18,6 +18,7 @@ from test_pose_eval import O, P, _dataset
 from acoid_jax import graph, pose_eval
 from acoid_jax.baselines import pose as bpose
 from acoid_jax.baselines import protocol
+from acoid_jax.pose_eval import PoseOptions
 
 
 def _oracle_probs(params, pair, received, cfg, *, key=None):
@@ -61,6 +62,11 @@ def test_oracle_recovers_the_exact_pose_and_fuses_every_shared_object(ds):
     none = bpose.pose_metrics(ORACLE, None, None, ds, [0, 0, 0], 0.5, k_max=O)
     assert none["success_rate"] == 0.0 and none["no_estimate_rate"] == 1.0
     assert none["median_t_err_m"] is None and none["fusion"]["n_fused"] == O * P
+    # RANSAC's settings are arguments of the same program: 4 correspondences, >= 5 wanted
+    before = bpose.n_traces()
+    five = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 0.5, k_max=O,
+                              options=PoseOptions(min_inliers=5))  # fmt: skip
+    assert bpose.n_traces() == before and five["no_estimate_rate"] == 1.0
 
 
 def test_ours_and_the_oracle_baseline_agree_when_everything_is_shared(ds):

@@ -25,17 +25,25 @@ def work(tmp_path_factory):
     return tmp_path_factory.mktemp("work")
 
 
-def test_table1_smoke(work, tmp_path, monkeypatch, capsys):
-    """A smaller smoke version of `table1.py --quick`: one scenario, three methods."""
-    call(
-        "table1.py",
-        *("--quick", "--scenarios", "normal-1", "--methods", "ours,ours_ne,gcn_gm"),
-        *("--seconds", "6", "--steps", "3", "--baseline-steps", "3"),
-        *("--work", work, "--out", tmp_path / "r"),
-        monkeypatch=monkeypatch,
-        capsys=capsys,
-    )
-    got = rows(tmp_path / "r" / "table1-quick.csv")
+@pytest.fixture(scope="module")
+def table1_quick(work, tmp_path_factory):
+    """A smaller smoke version of `table1.py --quick` (one scenario, three methods): its
+    output folder; ours' run folder stays in `work` for the scripts that load it."""
+    out = tmp_path_factory.mktemp("table1")
+    with pytest.MonkeyPatch.context() as mp:
+        call(
+            "table1.py",
+            *("--quick", "--scenarios", "normal-1", "--methods", "ours,ours_ne,gcn_gm"),
+            *("--seconds", "6", "--steps", "3", "--baseline-steps", "3"),
+            *("--work", work, "--out", out),
+            monkeypatch=mp,
+            capsys=None,
+        )
+    return out
+
+
+def test_table1_smoke(table1_quick):
+    got = rows(table1_quick / "table1-quick.csv")
     refs = ["ref_appearance", "ref_appearance_mean"]
     floor = got.pop()
     assert [r["method"] for r in got] == ["ours", "ours_ne", *refs, "gcn_gm"]
@@ -46,7 +54,7 @@ def test_table1_smoke(work, tmp_path, monkeypatch, capsys):
         assert float(r["bis"]) >= 0.0 or r["bis"] == "nan"
         if r["method"] != "gcn_gm":  # ours and the references carry the diagnostics
             assert 0.0 <= float(r["node_acc"]) <= 1.0 and 0.0 <= float(r["retrieval_auc"]) <= 1
-    md = (tmp_path / "r" / "table1-quick.md").read_text()
+    md = (table1_quick / "table1-quick.md").read_text()
     assert "| ours |" in md and "appearance NN" in md
     assert "| ref_appearance_mean |" in md and "node acc" in md
 
@@ -434,3 +442,39 @@ def test_pose_noise_smoke(work, tmp_path, monkeypatch, capsys):
         assert (tmp_path / "r" / "pose_noise-quick.png").stat().st_size > 0
     printed = call("pose_noise.py", "--quick", *args, monkeypatch=monkeypatch, capsys=capsys)
     assert "simulating" not in printed and rows(tmp_path / "r" / "pose_noise-quick.csv") == got
+
+
+def test_pose_ransac_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
+    """RANSAC's settings scored on the validation run with Table I's finished model: one
+    row per setting, ours and random sharing; a run folder that is not there stops it."""
+    args = ["--quick", "--scenarios", "normal-1", "--seconds", "6", "--steps", "3"]
+    args += ["--runs", "table1-quick", "--inlier-m", "1,2", "--work", work, "--out", tmp_path]
+    out = call("pose_ransac.py", *args, monkeypatch=monkeypatch, capsys=capsys)
+    got = rows(tmp_path / "pose_ransac-quick.csv")
+    assert [(r["inlier_m"], r["min_inliers"]) for r in got] == [("1.0", "3"), ("2.0", "3")]
+    for r in got:
+        assert 0.0 <= float(r["ours_success"]) <= 1.0 and 0.0 <= float(r["random_success"]) <= 1
+    assert "Best mean ours success on validation" in out
+    with pytest.raises(SystemExit, match="--runs"):
+        call("pose_ransac.py", *args[:-4], "--runs", "nope", "--work", work, "--out", tmp_path,
+             monkeypatch=monkeypatch, capsys=capsys)  # fmt: skip
+
+
+def test_pose_ransac_best_setting_and_bad_grids(monkeypatch):
+    """The best mean ours success over scenarios and seeds; ties keep the default's
+    setting; a grid that is not numbers, or a threshold <= 0, is a clear error."""
+    from _scripts import load
+
+    R = load("pose_ransac.py", monkeypatch)
+    rows_ = [
+        {"inlier_m": m, "min_inliers": 3, "ours_success": s}
+        for m, s in ((0.5, 0.2), (1.0, 0.4), (2.0, 0.4), (0.5, 0.3), (1.0, 0.3), (2.0, 0.5))
+    ]
+    assert R.best(rows_) == (2.0, 3, pytest.approx(0.45))
+    tie = [{"inlier_m": m, "min_inliers": 3, "ours_success": 0.5} for m in (2.0, 1.0)]
+    assert R.best(tie)[:2] == (1.0, 3)  # the default's setting
+    p = R.parse(["--runs", "x", "--inlier-m", "1,2", "--min-inliers", "3,4"])
+    assert [(o.inlier_m, o.min_inliers) for o in R.settings(p)] == [(1, 3), (2, 3), (1, 4), (2, 4)]
+    for bad in (["--inlier-m", "0"], ["--inlier-m", "a"], ["--min-inliers", "1"]):
+        with pytest.raises(SystemExit, match="inlier"):
+            R.settings(R.parse(["--runs", "x", *bad]))

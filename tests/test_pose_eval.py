@@ -16,6 +16,7 @@ import pytest
 from acoid_jax import checkpoint, config, data, evaluate, model, pose_eval
 from acoid_jax.graph import STGraph
 from acoid_jax.pose import apply, relative_pose
+from acoid_jax.pose_eval import PoseOptions
 from acoid_jax.sharing import Embeddings, PairEmbeddings
 
 P, O, N_OBJ, T, F = 6, 6, 12, 2, 8
@@ -121,6 +122,24 @@ def test_perfect_embeddings_give_exact_poses_and_no_estimate_without_budget(ds):
     assert none["median_t_err_m"] is None and none["correspondences_per_pair"] == 0.0
     assert none["fusion"]["n_fused"] == O * P and none["fusion"]["gained"] == 0
     json.dumps(full, allow_nan=False)  # strict JSON
+
+
+def test_ransac_settings_are_arguments_of_one_program(ds):
+    """Every node shared: 4 exact correspondences a pair. At least 4 inliers: every pose;
+    at least 5: no estimate; a wider inlier threshold: every pose. RANSAC's settings are
+    traced, so the three share the default's program."""
+    d, pairs = ds
+    pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **MATCH)
+    before = pose_eval.n_traces()
+    got = {
+        opts: pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, options=opts, **MATCH)
+        for opts in (PoseOptions(min_inliers=4), PoseOptions(min_inliers=5),
+                     PoseOptions(inlier_m=3.0))
+    }  # fmt: skip
+    assert pose_eval.n_traces() == before
+    four, five, wide = got.values()
+    assert four["success_rate"] == 1.0 == wide["success_rate"]
+    assert five["no_estimate_rate"] == 1.0 and five["success_rate"] == 0.0
 
 
 def test_grid_over_budgets_and_rounds(ds, tmp_path):

@@ -10,9 +10,10 @@ list (`fusion.fuse` with the estimated pose, merging only RANSAC's inliers by de
 and `fusion.fusion_quality`), exactly as `pose_eval` does for ours.
 
 One cached, jitted, vmapped program per (module, module config, k_max, PoseOptions),
-as `protocol._program`: params, pairs, pose inputs, keys, budgets `[B_k, R]`, τ and a
-rejecting module's rejection threshold are its arguments, so budgets, τ, thresholds and
-trained params of one shape share a compiled program
+as `protocol._program`: params, pairs, pose inputs, keys, budgets `[B_k, R]`, τ, a
+rejecting module's rejection threshold and RANSAC's inlier threshold and minimum count
+are its arguments, so budgets, τ, thresholds, RANSAC settings and trained params of one
+shape share a compiled program
 (`n_traces()` counts traces). The host reduces like ours: `pose.pose_summary` over the
 pairs and the fusion counts summed (`pose_grid` -> `pose_eval.PoseGrid`, `pose_metrics`
 -> the dict of `pose_eval.pose_metrics`).
@@ -50,6 +51,8 @@ from acoid_jax.pose_eval import (
     PoseOptions,
     pose_from_match,
     pose_inputs,
+    split_ransac,
+    with_ransac,
 )
 
 # --------------------------------------------------------------------------- device
@@ -81,25 +84,28 @@ def _program(module, cfg, k_max: int, opts: PoseOptions) -> Callable:
     [P, B_k, R]`, jitted; module, cfg (but its rejection threshold, an argument as in
     `protocol._program`), k_max and the options are closed over (static)."""
     static, threshold = split_threshold(cfg)
+    opts, inlier_m, min_inliers = split_ransac(opts)
     cache_key = (_static_key(module), _static_key(static), k_max, opts)
     if cache_key not in _PROGRAMS:
 
-        def one(cfg, params, pair, inp, key, budgets, tau):
+        def one(cfg, opts, params, pair, inp, key, budgets, tau):
             def per_budget(b):
                 return pair_pose(module, params, cfg, pair, inp, b, key, tau, k_max, opts)
 
             return jax.vmap(per_budget)(budgets)
 
-        def run(params, pairs, inputs, keys, budgets, tau, threshold):
+        def run(params, pairs, inputs, keys, budgets, tau, threshold, ransac):
             tracing.count(("baseline_pose", *cache_key[2:]))  # once per trace, not per call
-            per_pair = functools.partial(one, with_threshold(static, threshold))
+            per_pair = functools.partial(
+                one, with_threshold(static, threshold), with_ransac(opts, *ransac)
+            )
             axes = (None, 0, 0, 0, None, None)
             return jax.vmap(per_pair, in_axes=axes)(params, pairs, inputs, keys, budgets, tau)
 
         _PROGRAMS[cache_key] = (jax.jit(run), module, static)  # module, cfg: pinned for ids
     fn = _PROGRAMS[cache_key][0]
     return lambda params, pairs, inputs, keys, budgets, tau: fn(
-        params, pairs, inputs, keys, budgets, tau, threshold
+        params, pairs, inputs, keys, budgets, tau, threshold, (inlier_m, min_inliers)
     )
 
 
