@@ -56,7 +56,9 @@ class PoseOptions(NamedTuple):
     """The pose solve and its success test (hashable: part of the program's cache key)."""
 
     iters: int = 64  # RANSAC hypotheses (static)
-    inlier_m: float = 1.0  # RANSAC inlier threshold, metres
+    # RANSAC inlier threshold, metres: 3 m, chosen on the validation runs of all four
+    # scenarios (experiments/pose_ransac.py; 1 m before session 19)
+    inlier_m: float = 3.0
     min_inliers: int = 3  # fewer inliers: no estimate
     t_thresh: float = 1.0  # success: translation error below this (metres) ...
     yaw_thresh_deg: float = 5.0  # ... and yaw error below this (degrees)

@@ -126,7 +126,7 @@ def test_perfect_embeddings_give_exact_poses_and_no_estimate_without_budget(ds):
 
 def test_ransac_settings_are_arguments_of_one_program(ds):
     """Every node shared: 4 exact correspondences a pair. At least 4 inliers: every pose;
-    at least 5: no estimate; a wider inlier threshold: every pose. RANSAC's settings are
+    at least 5: no estimate; a narrower inlier threshold: every pose. RANSAC's settings are
     traced, so the three share the default's program."""
     d, pairs = ds
     pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **MATCH)
@@ -134,11 +134,11 @@ def test_ransac_settings_are_arguments_of_one_program(ds):
     got = {
         opts: pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, options=opts, **MATCH)
         for opts in (PoseOptions(min_inliers=4), PoseOptions(min_inliers=5),
-                     PoseOptions(inlier_m=3.0))
+                     PoseOptions(inlier_m=0.5))
     }  # fmt: skip
     assert pose_eval.n_traces() == before
-    four, five, wide = got.values()
-    assert four["success_rate"] == 1.0 == wide["success_rate"]
+    four, five, narrow = got.values()
+    assert four["success_rate"] == 1.0 == narrow["success_rate"]
     assert five["no_estimate_rate"] == 1.0 and five["success_rate"] == 0.0
 
 
