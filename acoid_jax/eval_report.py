@@ -15,10 +15,10 @@ from collections.abc import Mapping, Sequence
 
 from acoid_jax import config as config_lib
 from acoid_jax import data as data_lib
-from acoid_jax import diagnostics, pipeline
+from acoid_jax import diagnostics, pipeline, pose_eval
 from acoid_jax.coid_eval import report_from_pairs
 from acoid_jax.report_tables import comparison_table
-from acoid_jax.sharing import POLICIES
+from acoid_jax.sharing import POLICIES, PairEmbeddings
 
 
 def tau_split(cfg: config_lib.Config, splits: Mapping[str, data_lib.PairData]) -> str | None:
@@ -105,3 +105,28 @@ def reference_report(cfg, splits, kind: str, split: str, val_name: str | None, *
     r = _report(method, cfg, splits, split, val_name, [cfg.sharing.policy], 64, kw)
     keep = ("tau", "tau_source", "tau_f1", "policies", "diagnostics")
     return {k: r[k] for k in keep}
+
+
+def report_pose(
+    cfg,
+    pairs: PairEmbeddings,
+    data: data_lib.PairData | pose_eval.PoseInputs,
+    doc: Mapping,
+    *,
+    policies: Sequence[str] | None = None,
+    seed: int = 0,
+    options: pose_eval.PoseOptions = pose_eval.PoseOptions(),
+    **match_kw,
+) -> dict:
+    """{policy: `pose_metrics`} at an `evaluate.report` `doc`'s operating point (its
+    budgets and τ; `cfg.sharing` k_max and λ; every policy of the doc by default) for the
+    embeddings `pairs` of the evaluated split `data`; match_kw as `evaluate.match_options`
+    gives them for the report's matcher."""
+    inputs = data if isinstance(data, pose_eval.PoseInputs) else pose_eval.pose_inputs(data)
+    common = dict(seed=seed, k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, options=options)
+    return {
+        pol: pose_eval.pose_metrics(
+            inputs, pairs, doc["budgets"], pol, float(doc["tau"]), **common, **match_kw
+        )
+        for pol in (policies or list(doc["policies"]))
+    }

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from acoid_jax import cli, pose_eval
+from acoid_jax import cli, eval_report, pose_eval
 from acoid_jax import config as config_lib
 from acoid_jax.cli import UserError
 from acoid_jax.coid_eval import (  # noqa: F401 (the rest: re-exported for old callers)
@@ -152,7 +152,7 @@ def _from_checkpoint(args, rest) -> tuple[dict, Path]:
         from acoid_jax.training import capacities
 
         pairs = embed_split(params, cfg.model, test, args.batch, capacities(cfg.train, test))
-        doc["pose"] = pose_eval.report_pose(cfg, pairs, test, doc, seed=args.seed, **kw)
+        doc["pose"] = eval_report.report_pose(cfg, pairs, test, doc, seed=args.seed, **kw)
         doc["table"] += "\n\n" + pose_table(doc)
     doc["checkpoint"] = {"path": str(args.checkpoint), "step": meta.get("step")}
     doc["data"] = str(args.data)

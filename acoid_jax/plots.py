@@ -5,7 +5,7 @@ matplotlib is optional (the `plot` extra) and is imported inside the functions.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -105,3 +105,13 @@ def plot_learning_curve(history: Sequence[dict], path, references: dict | None =
         ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, plt, path)
+
+
+def plot_pose_grid(grids: Mapping, path):
+    """Fig. 4-style heat map of pose success over budget (nodes per round) × rounds, one
+    panel per policy ({policy: `pose_eval.PoseGrid`} of one budget list)."""
+    first = next(iter(grids.values()))
+    success = np.stack([g.success_rate for g in grids.values()])
+    return plot_sweep_heatmaps(
+        success, first.budgets[:, 0], list(grids), path, label="pose success"
+    )

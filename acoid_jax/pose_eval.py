@@ -11,15 +11,15 @@ All of it is one `jit(vmap(vmap(...)))` program over pairs and budgets (the roun
 from the protocol's scan), compiled once per shape and option set; budgets and τ are
 traced. The host then reduces with `pose.pose_summary` and sums the fusion counts.
 
-A library module (host side): `pose_inputs` reads a `data.PairData`; `report_pose` is
-what `evaluate --pose` adds to the report (every policy of the report); `pose_grid` is
-the budget × rounds grid of a Fig. 4-style heat map (`plot_pose_grid`); docs/pose.md.
+A library module (host side): `pose_inputs` reads a `data.PairData`; `pose_metrics` is
+one operating point (`eval_report.report_pose`: what `evaluate --pose` adds to the
+report); `pose_grid` is the budget × rounds grid of a Fig. 4-style heat map
+(`plots.plot_pose_grid`); docs/pose.md.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import jax
@@ -382,40 +382,3 @@ def pose_metrics(
             else None
         },
     }
-
-
-def report_pose(
-    cfg,
-    pairs: PairEmbeddings,
-    data: data_lib.PairData | PoseInputs,
-    doc: Mapping,
-    *,
-    policies: Sequence[str] | None = None,
-    seed: int = 0,
-    options: PoseOptions = PoseOptions(),
-    **match_kw,
-) -> dict:
-    """{policy: `pose_metrics`} at an `evaluate.report` `doc`'s operating point (its
-    budgets and τ; `cfg.sharing` k_max and λ; every policy of the doc by default) for the
-    embeddings `pairs` of the evaluated split `data`; match_kw as `evaluate.match_options`
-    gives them for the report's matcher."""
-    inputs = data if isinstance(data, PoseInputs) else pose_inputs(data)
-    common = dict(seed=seed, k_max=cfg.sharing.k_max, lam=cfg.sharing.lam, options=options)
-    return {
-        pol: pose_metrics(
-            inputs, pairs, doc["budgets"], pol, float(doc["tau"]), **common, **match_kw
-        )
-        for pol in (policies or list(doc["policies"]))
-    }
-
-
-def plot_pose_grid(grids: Mapping[str, PoseGrid], path):
-    """Fig. 4-style heat map of pose success over budget (nodes per round) × rounds, one
-    panel per policy ({policy: PoseGrid} of one budget list); the `plot` extra."""
-    from acoid_jax import plots
-
-    first = next(iter(grids.values()))
-    success = np.stack([g.success_rate for g in grids.values()])
-    return plots.plot_sweep_heatmaps(
-        success, first.budgets[:, 0], list(grids), path, label="pose success"
-    )

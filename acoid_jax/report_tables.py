@@ -102,7 +102,7 @@ def comparison_table(doc: Mapping) -> str:
 
 def pose_table(doc: Mapping) -> str:
     """The pose and fusion metrics of `--pose` (`doc["pose"]`, from
-    `pose_eval.report_pose`), one row per policy (Markdown)."""
+    `eval_report.report_pose`), one row per policy (Markdown)."""
     first = next(iter(doc["pose"].values()))
     head = (
         f"Relative pose from the collaborator -> ego matches on {doc['split']} (budgets "

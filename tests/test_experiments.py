@@ -471,8 +471,9 @@ def test_pose_ransac_best_setting_and_bad_grids(monkeypatch):
         for m, s in ((0.5, 0.2), (1.0, 0.4), (2.0, 0.4), (0.5, 0.3), (1.0, 0.3), (2.0, 0.5))
     ]
     assert R.best(rows_) == (2.0, 3, pytest.approx(0.45))
-    tie = [{"inlier_m": m, "min_inliers": 3, "ours_success": 0.5} for m in (2.0, 1.0)]
-    assert R.best(tie)[:2] == (1.0, 3)  # the default's setting
+    default = R.PoseOptions().inlier_m
+    tie = [{"inlier_m": m, "min_inliers": 3, "ours_success": 0.5} for m in (0.5, default)]
+    assert R.best(tie)[:2] == (default, 3)  # the default's setting
     p = R.parse(["--runs", "x", "--inlier-m", "1,2", "--min-inliers", "3,4"])
     assert [(o.inlier_m, o.min_inliers) for o in R.settings(p)] == [(1, 3), (2, 3), (1, 4), (2, 4)]
     for bad in (["--inlier-m", "0"], ["--inlier-m", "a"], ["--min-inliers", "1"]):

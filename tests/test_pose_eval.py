@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acoid_jax import checkpoint, config, data, evaluate, model, pose_eval
+from acoid_jax import checkpoint, config, data, evaluate, model, plots, pose_eval
 from acoid_jax.graph import STGraph
 from acoid_jax.pose import apply, relative_pose
 from acoid_jax.pose_eval import PoseOptions
@@ -159,7 +159,7 @@ def test_grid_over_budgets_and_rounds(ds, tmp_path):
     r = pose_eval.pose_grid(d, pairs, [O], 1, "random", TAU, seed=3, **MATCH)
     assert r.success_rate.tolist() == [[1.0]]
     if importlib.util.find_spec("matplotlib"):  # the Fig. 4-style heat map
-        path = pose_eval.plot_pose_grid({"ours": g, "ours again": g}, tmp_path / "pose.png")
+        path = plots.plot_pose_grid({"ours": g, "ours again": g}, tmp_path / "pose.png")
         assert path.stat().st_size > 0
 
 
