@@ -53,7 +53,7 @@ FIELDS = (
     "median_t_err_m", "median_yaw_err_deg", "success_by_rounds", "corr_per_pair",
     "inliers_per_pair", "duplicates_per_pair", "gained_per_pair", "added_per_pair",
     "merged_per_pair", "merged_correct_frac", "merged_err_m", "f1", "bis", "tau", "seconds",
-    "success_by_k", "success_grid",
+    "success_by_k", "success_grid", "inlier_m", "min_inliers",
 )  # fmt: skip
 SHOWN = (  # (column, header) of the Markdown tables
     ("success_rate", "pose success"),
@@ -189,6 +189,18 @@ def _context(score: pipeline.Score, t0: float) -> dict:
     }
 
 
+def _check_settings(rows, opts: pose_eval.PoseOptions, path) -> None:
+    """A CSV holds rows of one RANSAC setting: rows kept from it (they record theirs;
+    rows from before the columns existed are taken as they are) must have this call's."""
+    got = {(float(r["inlier_m"]), int(r["min_inliers"])) for r in rows if r.get("inlier_m")}
+    want = (opts.inlier_m, opts.min_inliers)
+    if got - {want}:
+        raise SystemExit(
+            f"{path} holds rows at RANSAC settings {sorted(got)} (inlier m, min inliers), this "
+            f"call's are {want}: pass them (--inlier-m, --min-inliers) or another --tag"
+        )
+
+
 def options(args) -> pose_eval.PoseOptions:
     """The RANSAC settings of the command line (the defaults where a script has none; the
     success test stays the default's)."""
@@ -244,6 +256,7 @@ def ours_rows(
         )  # fmt: skip
         score = pipeline.score(emb, cfg, policy=pol, split=split, seed=seed, tau=tau)
         extra = _context(score, t1) | (_sweep(g, ks) if ks else {})
+        extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers}
         rows[name] = row_from_metrics(bpose.metrics_from_grid(g, opts), extra)
         log(f"    {name}: pose success {rows[name]['success_rate']:.3f} (tau {tau.value:.3f})")
     return rows
@@ -266,6 +279,7 @@ def baseline_row(
     )  # fmt: skip
     score = pipeline.score(b, cfg, splits, split=split, seed=seed, tau=tau)
     extra = _context(score, t0) | (_sweep(g, ks) if ks else {})
+    extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers}
     row = row_from_metrics(bpose.metrics_from_grid(g, opts), extra)
     log(f"    {name} (seed {seed}): {row['seconds']:.0f} s, pose success {row['success_rate']:.3f}")
     return row
@@ -384,6 +398,7 @@ def main(argv=None) -> int:
     runs = work / "runs" / (args.runs or tag)
     base_runs = work / "runs" / args.baseline_runs if args.baseline_runs else runs
     rows = [] if args.fresh else read_rows(out / f"{tag}.csv")
+    _check_settings(rows, options(args), out / f"{tag}.csv")
     have = {(r["scenario"], r["method"], int(r["seed"])) for r in rows}
     t0, sizes = time.perf_counter(), None
     cmd = " ".join(sys.argv[1:] if argv is None else argv)

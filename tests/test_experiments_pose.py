@@ -67,3 +67,15 @@ def test_pose_smoke(tmp_path):
     again = rows(tmp_path / "r" / "again.csv")
     keep = ("method", "success_rate", "f1", "tau", "corr_per_pair")
     assert [{k: r[k] for k in keep} for r in again] == [{k: r[k] for k in keep} for r in got]
+
+
+def test_pose_csv_keeps_one_ransac_setting(monkeypatch):
+    """Rows kept from a CSV must be of this call's RANSAC setting (rows from before the
+    columns existed are taken as they are): a call at another setting is a clear error."""
+    from _scripts import load
+
+    P = load("pose.py", monkeypatch)
+    opts = P.pose_eval.PoseOptions(inlier_m=3.0, min_inliers=3)
+    P._check_settings([{"inlier_m": "3.0", "min_inliers": "3"}, {"seed": "0"}], opts, "x.csv")
+    with pytest.raises(SystemExit, match=r"x.csv holds rows at RANSAC settings \[\(1.0, 3\)\]"):
+        P._check_settings([{"inlier_m": "1.0", "min_inliers": "3"}], opts, "x.csv")
