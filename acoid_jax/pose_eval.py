@@ -9,7 +9,7 @@ sets are the evaluation's) -> after every round the collaborator -> ego match
 the logged global poses, and the fused list (`fusion.fuse`, `fusion.fusion_quality`).
 All of it is one `jit(vmap(vmap(...)))` program over pairs and budgets (the round axis
 from the protocol's scan), compiled once per shape and option set; budgets and τ are
-traced. The host then reduces with `pose.pose_summary` and sums the fusion counts.
+traced. The host then reduces over the pairs (`pose_tally`).
 
 A library module (host side): `pose_inputs` reads a `data.PairData`; `pose_metrics` is
 one operating point (`eval_report.report_pose`: what `evaluate --pose` adds to the
@@ -34,22 +34,17 @@ from acoid_jax.pose import (
     apply,
     correspondences_from_match,
     pose_error,
-    pose_summary,
     ransac_2d,
     relative_pose,
 )
-from acoid_jax.sharing import LAMBDA, POLICIES, PairEmbeddings, pair_geometry, share_from_geometry
-
-FUSION_SUMS = (
-    "n_fused",
-    "n_added",
-    "duplicates",
-    "gained",
-    "n_merged",
-    "n_merged_correct",
-    "merged_err_sum",
-    "n_merged_rows",
+from acoid_jax.pose_tally import (  # noqa: F401 (FUSION_SUMS, PoseGrid: re-exported)
+    FUSION_SUMS,
+    PoseGrid,
+    grid_from_outputs,
+    metrics_from_grid,
+    round_budgets,
 )
+from acoid_jax.sharing import LAMBDA, POLICIES, PairEmbeddings, pair_geometry, share_from_geometry
 
 
 class PoseOptions(NamedTuple):
@@ -84,18 +79,6 @@ class PairPose(NamedTuple):
     n_corr: jax.Array  # [] int32 correspondences (matched received nodes)
     n_inliers: jax.Array  # [] int32 RANSAC's best inlier count
     fusion: FusionQuality  # of the fused list with the estimated pose
-
-
-class PoseGrid(NamedTuple):
-    """Host summary over pairs of every (budget, interaction count): arrays [B_k, R]."""
-
-    budgets: np.ndarray  # [B_k, R] int32 per-round budgets
-    success_rate: np.ndarray  # [B_k, R]
-    no_estimate_rate: np.ndarray  # [B_k, R]
-    median_t_err: np.ndarray  # [B_k, R] metres (nan where no pair has an estimate)
-    median_yaw_err_deg: np.ndarray  # [B_k, R]
-    fusion: dict  # {FUSION_SUMS name: [B_k, R] sums over pairs}
-    n_pairs: int
 
 
 def pose_inputs(data: data_lib.PairData) -> PoseInputs:
@@ -290,40 +273,12 @@ def pose_grid(
     """
     inputs = data if isinstance(data, PoseInputs) else pose_inputs(data)
     _check(pairs, inputs)
-    b = np.asarray(budgets, np.int32)
-    b = np.broadcast_to(b[:, None], (b.shape[0], rounds)) if b.ndim == 1 else b
-    if b.shape[1] != rounds:
-        raise ValueError(f"budgets have {b.shape[1]} rounds, expected {rounds}")
+    b = round_budgets(budgets, rounds)
     static, inlier_m, min_inliers = split_ransac(options)
     fn = _program(policy, k_max, float(lam), static, pair_batch, tuple(sorted(match_kw.items())))
     out = fn(pairs, inputs, jnp.asarray(b), jax.random.key(seed), jnp.float32(tau), inlier_m,
              min_inliers)  # fmt: skip
-    out = jax.tree.map(np.asarray, out)  # [P, B_k, R]
-    shape = b.shape
-    stats = np.full((4, *shape), np.nan)
-    for i in np.ndindex(*shape):
-        s = pose_summary(
-            out.t_err[(slice(None), *i)],
-            out.yaw_err[(slice(None), *i)],
-            out.ok[(slice(None), *i)],
-            t_thresh=options.t_thresh,
-            yaw_thresh_deg=options.yaw_thresh_deg,
-        )
-        stats[(slice(None), *i)] = (
-            s.success_rate,
-            s.no_estimate_rate,
-            s.median_t_err,
-            s.median_yaw_err_deg,
-        )
-    fusion = {k: getattr(out.fusion, k).sum(0) for k in FUSION_SUMS}
-    fusion["n_corr"] = out.n_corr.sum(0)
-    fusion["n_inliers"] = out.n_inliers.sum(0)
-    return PoseGrid(np.array(b), *stats, fusion=fusion, n_pairs=int(out.ok.shape[0]))
-
-
-def _num(x) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
+    return grid_from_outputs(jax.tree.map(np.asarray, out), b, options)  # out: [P, B_k, R]
 
 
 def pose_metrics(
@@ -362,23 +317,4 @@ def pose_metrics(
         options=options,
         **match_kw,
     )
-    f = {k: v[0, -1] for k, v in g.fusion.items()}
-    n = g.n_pairs
-    return {
-        "pairs": n,
-        "success_rate": _num(g.success_rate[0, -1]),
-        "no_estimate_rate": _num(g.no_estimate_rate[0, -1]),
-        "median_t_err_m": _num(g.median_t_err[0, -1]),
-        "median_yaw_err_deg": _num(g.median_yaw_err_deg[0, -1]),
-        "t_thresh_m": float(options.t_thresh),
-        "yaw_thresh_deg": float(options.yaw_thresh_deg),
-        "success_by_rounds": [_num(x) for x in g.success_rate[0]],
-        "correspondences_per_pair": float(f["n_corr"]) / n,
-        "inliers_per_pair": float(f["n_inliers"]) / n,
-        "fusion": {k: int(f[k]) for k in FUSION_SUMS if k != "merged_err_sum"}
-        | {
-            "merged_err_m": _num(f["merged_err_sum"] / f["n_merged_rows"])
-            if f["n_merged_rows"]
-            else None
-        },
-    }
+    return metrics_from_grid(g, options)

@@ -93,7 +93,7 @@ def test_held_sets_are_the_protocols_and_success_follows_three_arrivals(ds):
     enough = tp >= 3
     np.testing.assert_array_equal(out.ok[:, 0], enough)
     assert (out.t_err[:, 0][enough] < 1e-3).all()
-    g = bpose.grid_from_outputs(out, budgets[None])
+    g = bpose.grid_from_outputs(out, budgets[None], PoseOptions())
     np.testing.assert_allclose(g.success_rate[0], enough.mean(0))
 
 

@@ -14,9 +14,8 @@ as `protocol._program`: params, pairs, pose inputs, keys, budgets `[B_k, R]`, τ
 rejecting module's rejection threshold and RANSAC's inlier threshold and minimum count
 are its arguments, so budgets, τ, thresholds, RANSAC settings and trained params of one
 shape share a compiled program
-(`n_traces()` counts traces). The host reduces like ours: `pose.pose_summary` over the
-pairs and the fusion counts summed (`pose_grid` -> `pose_eval.PoseGrid`, `pose_metrics`
--> the dict of `pose_eval.pose_metrics`).
+(`n_traces()` counts traces). The host reduces with ours' code (`pose_tally`:
+`pose_grid` -> `PoseGrid`, `pose_metrics` -> the dict of `pose_eval.pose_metrics`).
 """
 
 from __future__ import annotations
@@ -40,19 +39,20 @@ from acoid_jax.baselines.protocol import (
 )
 from acoid_jax.batching import padded_chunks
 from acoid_jax.graph import Pair
-from acoid_jax.pose import (
-    pose_summary,
-)
 from acoid_jax.pose_eval import (
-    FUSION_SUMS,
     PairPose,
-    PoseGrid,
     PoseInputs,
     PoseOptions,
     pose_from_match,
     pose_inputs,
     split_ransac,
     with_ransac,
+)
+from acoid_jax.pose_tally import (  # noqa: F401 (grid_from_outputs: re-exported)
+    PoseGrid,
+    grid_from_outputs,
+    metrics_from_grid,
+    round_budgets,
 )
 
 # --------------------------------------------------------------------------- device
@@ -154,54 +154,6 @@ def pose_outputs(
     return jax.tree.map(lambda *a: np.concatenate(a), *parts)
 
 
-def grid_from_outputs(out: PairPose, budgets, options: PoseOptions = PoseOptions()) -> PoseGrid:
-    """`PoseGrid [B_k, R]` of device outputs `[P, B_k, R]`: `pose_summary` per cell over
-    the pairs (a missing estimate is a failure), fusion counts summed over the pairs."""
-    b = np.asarray(budgets, np.int32)
-    stats = np.full((4, *b.shape), np.nan)
-    for i in np.ndindex(*b.shape):
-        cell = (slice(None), *i)
-        s = pose_summary(
-            out.t_err[cell],
-            out.yaw_err[cell],
-            out.ok[cell],
-            t_thresh=options.t_thresh,
-            yaw_thresh_deg=options.yaw_thresh_deg,
-        )
-        stats[cell] = (s.success_rate, s.no_estimate_rate, s.median_t_err, s.median_yaw_err_deg)
-    fusion = {k: np.asarray(getattr(out.fusion, k)).sum(0) for k in FUSION_SUMS}
-    fusion["n_corr"] = np.asarray(out.n_corr).sum(0)
-    fusion["n_inliers"] = np.asarray(out.n_inliers).sum(0)
-    return PoseGrid(b.copy(), *stats, fusion=fusion, n_pairs=int(np.asarray(out.ok).shape[0]))
-
-
-def _num(x) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
-def metrics_from_grid(g: PoseGrid, options: PoseOptions = PoseOptions(), row: int = 0) -> dict:
-    """The JSON-able dict of `pose_eval.pose_metrics` for budget row `row` of a grid,
-    after its last round (`success_by_rounds`: after every round)."""
-    f = {k: v[row, -1] for k, v in g.fusion.items()}
-    n = g.n_pairs
-    rows = f["n_merged_rows"]
-    return {
-        "pairs": n,
-        "success_rate": _num(g.success_rate[row, -1]),
-        "no_estimate_rate": _num(g.no_estimate_rate[row, -1]),
-        "median_t_err_m": _num(g.median_t_err[row, -1]),
-        "median_yaw_err_deg": _num(g.median_yaw_err_deg[row, -1]),
-        "t_thresh_m": float(options.t_thresh),
-        "yaw_thresh_deg": float(options.yaw_thresh_deg),
-        "success_by_rounds": [_num(x) for x in g.success_rate[row]],
-        "correspondences_per_pair": float(f["n_corr"]) / n,
-        "inliers_per_pair": float(f["n_inliers"]) / n,
-        "fusion": {k: int(f[k]) for k in FUSION_SUMS if k != "merged_err_sum"}
-        | {"merged_err_m": _num(f["merged_err_sum"] / rows) if rows else None},
-    }
-
-
 def pose_grid(
     module,
     params,
@@ -218,10 +170,7 @@ def pose_grid(
 ) -> PoseGrid:
     """Pose success and fusion of a baseline over every (budget, interaction count 1..R):
     budgets `[B_k]` (k per round) or `[B_k, R]`; random query nodes, key(seed)."""
-    b = np.asarray(budgets, np.int32)
-    b = np.broadcast_to(b[:, None], (b.shape[0], rounds)) if b.ndim == 1 else b
-    if b.shape[1] != rounds:
-        raise ValueError(f"budgets have {b.shape[1]} rounds, expected {rounds}")
+    b = round_budgets(budgets, rounds)
     out = pose_outputs(
         module, params, cfg, data, b, tau, seed=seed, k_max=k_max, options=options, batch=batch
     )
