@@ -460,6 +460,28 @@ def test_pose_ransac_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
              monkeypatch=monkeypatch, capsys=capsys)  # fmt: skip
 
 
+def test_pose_split_val_scores_a_baseline_on_validation(work, table1_quick, tmp_path,
+                                                         monkeypatch, capsys):  # fmt: skip
+    """`pose.py --split val` for a baseline: Table I's finished GCN-GM is loaded (nothing
+    trained), τ is the one chosen on val either way, and the row scores the validation
+    run (its size), where `--split test` reproduces Table I's test F1."""
+    folders = sorted(p.name for p in (work / "runs" / "table1-quick").iterdir())
+    got = {}
+    for split in ("val", "test"):
+        args = [*POSE_ARGS, "--baseline-steps", "3", "--methods", "gcn_gm", "--split", split]
+        args += ["--runs", "table1-quick", "--work", work, "--out", tmp_path / split]
+        call("pose.py", "--quick", *args, monkeypatch=monkeypatch, capsys=capsys)
+        (got[split],) = rows(tmp_path / split / "pose-quick.csv")
+    assert sorted(p.name for p in (work / "runs" / "table1-quick").iterdir()) == folders
+    sizes = {s: len(np.load(next((work / "cache").glob(f"normal-1-*/{s}.npz")))["run"])
+             for s in ("val", "test")}  # fmt: skip
+    assert sizes["val"] != sizes["test"]  # else the check below could not tell them apart
+    assert {s: int(r["pairs"]) for s, r in got.items()} == sizes
+    assert got["val"]["tau"] == got["test"]["tau"]
+    (table,) = [r for r in rows(table1_quick / "table1-quick.csv") if r["method"] == "gcn_gm"]
+    assert float(got["test"]["f1"]) == pytest.approx(float(table["f1"]), abs=1e-6)
+
+
 def test_pose_ransac_best_setting_and_bad_grids(monkeypatch):
     """The best mean ours success over scenarios and seeds; ties keep the default's
     setting; a grid that is not numbers, or a threshold <= 0, is a clear error."""
