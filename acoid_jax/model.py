@@ -129,10 +129,13 @@ def init(key: Array, cfg: Any, feat_dim: int | None = None) -> Params:
 # ---------------------------------------------------------------- attention layer
 
 
-def _heads_first(x: Array, heads: int) -> Array:
-    """[G, M, H*d] -> [G, H, M, d]"""
+def _heads_first(x: Array, heads: int, slot_major: bool = False) -> Array:
+    """[G, M, H*d] -> [G, H, M, d]; slot_major: [T, O, H*d] -> [O, H, T, d] (groups
+    are the slots of a frame-major grid, moved in the same copy as the heads)."""
     g, m, hd = x.shape
-    return x.reshape(g, m, heads, hd // heads).transpose(0, 2, 1, 3)
+    return x.reshape(g, m, heads, hd // heads).transpose(
+        (1, 2, 0, 3) if slot_major else (0, 2, 1, 3)
+    )
 
 
 def _attend(q: Array, k: Array, v: Array, w_e: Array, attr: Array, emask: Array) -> Array:
@@ -166,13 +169,23 @@ def _project(p: Params, x: Array, proj: Array | None, scale: float = 1.0) -> Arr
 
 
 def edge_attention(
-    p: Params, x: Array, attr: Array, emask: Array, heads: int, act, proj: Array | None = None
+    p: Params,
+    x: Array,
+    attr: Array,
+    emask: Array,
+    heads: int,
+    act,
+    proj: Array | None = None,
+    *,
+    slot_major: bool = False,
 ) -> Array:
     """TransformerConv with a scalar edge attribute and root weight, on groups.
 
     Each group g (a frame for spatial edges, a slot for temporal ones) is a small
     graph of M nodes; edge (g, i) <- (g, j) exists where emask[g, i, j].
     x: [G, M, Din], attr: [G, M, M] float, emask: [G, M, M] bool
+    slot_major: x is the frame-major grid [T, O, Din] and the groups are its slots
+        (attr, emask [O, T, T]); the output stays [T, O, H*d]
     proj: optional [F, Din] W_v folded into the projections (x is then [G, M, F])
     returns: [G, M, H*d], act(W_skip x_i + sum_j alpha_ij (W_v x_j + e_ij w_e))
     """
@@ -181,11 +194,11 @@ def edge_attention(
     scale = 1.0 / math.sqrt(width // heads)  # folded into W_q
     # Four separate matmuls measured faster than one fused [Din, 4 * width] (slicing
     # the fused output costs more than it saves).
-    q = _heads_first(_project(p["W_q"], x, proj, scale), heads)  # [G, H, M, d]
-    k = _heads_first(_project(p["W_k"], x, proj), heads)
-    v = _heads_first(_project(p["W_v"], x, proj), heads)
+    q = _heads_first(_project(p["W_q"], x, proj, scale), heads, slot_major)  # [G, H, M, d]
+    k = _heads_first(_project(p["W_k"], x, proj), heads, slot_major)
+    v = _heads_first(_project(p["W_v"], x, proj), heads, slot_major)
     out = _attend(q, k, v, p["w_e"].reshape(heads, -1), attr, emask)
-    out = out.transpose(0, 2, 1, 3).reshape(g, m, width)
+    out = out.transpose((2, 0, 1, 3) if slot_major else (0, 2, 1, 3)).reshape(g, m, width)
     return act(_project(p["W_skip"], x, proj) + out)
 
 
@@ -268,9 +281,10 @@ def _layer(
     """
     s_attr, s_mask, t_attr, t_mask, inc, node_mask = edges
     hs = edge_attention(p["spat"], x, s_attr, s_mask, heads, act, proj)  # over O per frame
-    # Temporal groups are slots: transpose the (narrow) input, not the projections.
-    xt = x.swapaxes(0, 1)  # [O, T, Din]
-    ht = edge_attention(p["temp"], xt, t_attr, t_mask, heads, act, proj).swapaxes(0, 1)
+    # Temporal groups are slots. Moving the slot axis inside the heads-first relayout (a
+    # copy either way) instead of transposing the input and the output gives the same
+    # bits and a 1.26x faster embedding forward (benchmarks/README.md, session 20).
+    ht = edge_attention(p["temp"], x, t_attr, t_mask, heads, act, proj, slot_major=True)
     beta = _semantic_weights(p["sem"], hs, ht, inc)
     h = beta[0] * hs + beta[1] * ht
     # Re-zero padded cells so nothing downstream can read their root terms.

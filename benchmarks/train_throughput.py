@@ -139,9 +139,10 @@ def _network_prefix(params, g: graph_lib.STGraph, cfg, stop: str):
             continue
         h = model.edge_attention(layer["spat"], x, s_attr, s_mask, cfg.heads, act, proj)
         if stop == "temporal":
-            xt = x.swapaxes(0, 1)
-            ht = model.edge_attention(layer["temp"], xt, t_attr, t_mask, cfg.heads, act, proj)
-            h = h + ht.swapaxes(0, 1)
+            ht = model.edge_attention(
+                layer["temp"], x, t_attr, t_mask, cfg.heads, act, proj, slot_major=True
+            )
+            h = h + ht
         x = h
     return x
 

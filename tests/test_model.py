@@ -274,6 +274,31 @@ def test_grid_model_matches_dense_reference(params, seed, last_activation):
     np.testing.assert_allclose(z, z_ref, atol=1e-5)
 
 
+def test_slot_major_temporal_attention_is_the_transposed_one(params):
+    """The temporal layer reads the frame-major grid (`slot_major`): the same values as
+    attention on the transposed input, transposed back, and the same gradient."""
+    g = random_graph(32, p_valid=0.7)
+    from acoid_jax import graph as graph_lib
+
+    p = params["layers"][0]["temp"]
+    x = jnp.asarray(np.random.default_rng(33).standard_normal((T, O, CFG.in_proj), np.float32))
+    attr, emask = graph_lib.temporal_attr(g), graph_lib.temporal_mask(g)
+
+    def transposed(p, x):
+        return model.edge_attention(p, x.swapaxes(0, 1), attr, emask, CFG.heads, jnp.tanh).swapaxes(
+            0, 1
+        )
+
+    def slot_major(p, x):
+        return model.edge_attention(p, x, attr, emask, CFG.heads, jnp.tanh, slot_major=True)
+
+    np.testing.assert_allclose(slot_major(p, x), transposed(p, x), rtol=1e-6, atol=1e-6)
+    grads = [jax.grad(lambda p, x, f=f: jnp.sum(f(p, x) ** 2), argnums=(0, 1))(p, x)
+             for f in (slot_major, transposed)]  # fmt: skip
+    for a, b in zip(*map(jax.tree.leaves, grads), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_edge_attention_matches_dense_layer(params):
     """One attention layer alone, both edge types, with large edge attributes."""
     g = random_graph(30, p_valid=0.8)
