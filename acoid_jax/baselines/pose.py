@@ -48,7 +48,7 @@ from acoid_jax.pose_eval import (
     split_ransac,
     with_ransac,
 )
-from acoid_jax.pose_tally import (  # noqa: F401 (grid_from_outputs: re-exported)
+from acoid_jax.pose_tally import (
     PoseGrid,
     grid_from_outputs,
     metrics_from_grid,
