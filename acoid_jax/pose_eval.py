@@ -37,8 +37,7 @@ from acoid_jax.pose import (
     ransac_2d,
     relative_pose,
 )
-from acoid_jax.pose_tally import (  # noqa: F401 (FUSION_SUMS, PoseGrid: re-exported)
-    FUSION_SUMS,
+from acoid_jax.pose_tally import (
     PoseGrid,
     grid_from_outputs,
     metrics_from_grid,

@@ -30,6 +30,7 @@ pairs) with each of the two layouts. Results: benchmarks/results/packed_nodes.js
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -131,24 +132,20 @@ def _transposed_layer(p, x, edges, heads, act, proj=None):
     return jnp.where(node_mask[..., None], h, 0.0), beta
 
 
+@contextlib.contextmanager
+def _transposed_layout():
+    """`model._layer` replaced by `_transposed_layer` while a program is traced."""
+    library_layer, model._layer = model._layer, _transposed_layer
+    try:
+        yield
+    finally:
+        model._layer = library_layer
+
+
 def transposed_embed(params, g: STGraph, cfg):
-    """`model.embed` with `_transposed_layer` (the same values, bit for bit)."""
-    act = nn.activation(cfg.activation)
-    edges = model.edge_inputs(g, cfg)
-    x = jnp.where(g.mask[..., None], g.feat, 0.0)
-    w_proj = params["proj"]["w"]
-    fold = x.shape[-1] <= w_proj.shape[1]
-    x = x if fold else x @ w_proj
-    last = len(params["layers"]) - 1
-    for i, p in enumerate(params["layers"]):
-        a = act if i < last or getattr(cfg, "last_activation", True) else (lambda h: h)
-        x, beta = _transposed_layer(p, x, edges, cfg.heads, a, w_proj if fold and i == 0 else None)
-    m = nn.l2_normalize(x) if cfg.normalize else x
-    m = jnp.where(g.mask[..., None], m, 0.0)
-    zs = model._pool(params["pool"]["spat"], m, g.mask, cfg.pool_ratio)
-    zt = model._pool(params["pool"]["temp"], m.swapaxes(0, 1), g.mask.T, cfg.pool_ratio)
-    z = beta[0] * zs + beta[1] * zt
-    return m, (nn.l2_normalize(z) if cfg.normalize else z), beta
+    """`model.embed` traced with `_transposed_layer` (the same values, bit for bit)."""
+    with _transposed_layout():
+        return model.embed(params, g, cfg)
 
 
 # ------------------------------------------------------------------ the graphs
@@ -188,15 +185,6 @@ def _loss(embed_fn):
         return jnp.sum(m * target) + jnp.sum(z)
 
     return jax.grad(loss)
-
-
-def _median_time(fn, args, reps: int) -> list[float]:
-    out = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        out.append(time.perf_counter() - t)
-    return out
 
 
 def _variants(cfg, cap: int) -> dict:
@@ -269,12 +257,10 @@ def train_steps(reps: int, batch: int = 32) -> dict:
     opt = training.make_optimizer(tcfg)
     state = opt.init(params)
     compiled = {"library": training.make_stepper(opt, mcfg, tcfg).step.lower(params, state, pairs)}
-    library_layer, model._layer = model._layer, _transposed_layer
-    try:
-        old = training.make_stepper(opt, mcfg, tcfg).step.lower(params, state, pairs)
-    finally:
-        model._layer = library_layer
-    compiled["transposed"] = old
+    with _transposed_layout():
+        compiled["transposed"] = training.make_stepper(opt, mcfg, tcfg).step.lower(
+            params, state, pairs
+        )
     compiled = {k: v.compile() for k, v in compiled.items()}
     times = {k: [] for k in compiled}
     for _ in range(reps):

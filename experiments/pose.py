@@ -40,7 +40,7 @@ from pathlib import Path
 import _common as C
 import numpy as np
 
-from acoid_jax import cli, coid_eval, pipeline, pose_eval, run_folders
+from acoid_jax import cli, coid_eval, pipeline, pose_eval, pose_tally, run_folders
 from acoid_jax import config as config_lib
 from acoid_jax.baselines import pose as bpose
 
@@ -257,7 +257,7 @@ def ours_rows(
         score = pipeline.score(emb, cfg, policy=pol, split=split, seed=seed, tau=tau)
         extra = _context(score, t1) | (_sweep(g, ks) if ks else {})
         extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers}
-        rows[name] = row_from_metrics(bpose.metrics_from_grid(g, opts), extra)
+        rows[name] = row_from_metrics(pose_tally.metrics_from_grid(g, opts), extra)
         log(f"    {name}: pose success {rows[name]['success_rate']:.3f} (tau {tau.value:.3f})")
     return rows
 
@@ -280,7 +280,7 @@ def baseline_row(
     score = pipeline.score(b, cfg, splits, split=split, seed=seed, tau=tau)
     extra = _context(score, t0) | (_sweep(g, ks) if ks else {})
     extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers}
-    row = row_from_metrics(bpose.metrics_from_grid(g, opts), extra)
+    row = row_from_metrics(pose_tally.metrics_from_grid(g, opts), extra)
     log(f"    {name} (seed {seed}): {row['seconds']:.0f} s, pose success {row['success_rate']:.3f}")
     return row
 
