@@ -178,13 +178,14 @@ def graphs(rng: np.random.Generator, masks: np.ndarray) -> STGraph:
 
 
 def _loss(embed_fn):
-    """A scalar of m and z of a batch (the backward of a train step through the net)."""
+    """The jitted gradient of a scalar of m and z of a batch (the backward of a train step
+    through the net)."""
 
     def loss(params, g, target):
         m, z, _ = jax.vmap(embed_fn, in_axes=(None, 0))(params, g)
         return jnp.sum(m * target) + jnp.sum(z)
 
-    return jax.grad(loss)
+    return jax.jit(jax.grad(loss))
 
 
 def _variants(cfg, cap: int) -> dict:
@@ -225,7 +226,7 @@ def measure(params, cfg, g: STGraph, target, cap: int, reps: int) -> dict:
     fns = {}
     for name, f in _variants(cfg, cap).items():
         fns[f"{name}_embed"] = (jax.jit(jax.vmap(f, in_axes=(None, 0))), (params, g))
-        fns[f"{name}_grad"] = (jax.jit(_loss(f)), (params, g, target))
+        fns[f"{name}_grad"] = (_loss(f), (params, g, target))
     cost = {k: _cost(f, a) for k, (f, a) in fns.items()}
     out = {k: jax.block_until_ready(f(*a)) for k, (f, a) in fns.items()}  # compile, warm
     diff = {k: _max_diff(out[k.replace(k.split("_")[0], "library")], v) for k, v in out.items()}

@@ -34,8 +34,8 @@ def test_variants_agree_with_the_library(case):
         for a, b in zip(ref, _embed(f, params, g), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     target = jnp.asarray(np.random.default_rng(6).standard_normal((3, P.T, P.O, CFG.width)))
-    g_ref = jax.jit(P._loss(lambda p, x: model.embed(p, x, CFG)))(params, g, target)
-    g_pack = jax.jit(P._loss(lambda p, x: P.packed_embed(p, x, CFG, most)))(params, g, target)
+    g_ref = P._loss(lambda p, x: model.embed(p, x, CFG))(params, g, target)
+    g_pack = P._loss(lambda p, x: P.packed_embed(p, x, CFG, most))(params, g, target)
     assert P._max_diff(g_ref, g_pack) < 1e-5
 
 
