@@ -58,6 +58,13 @@ class PoseOptions(NamedTuple):
     yaw_thresh_deg: float = 5.0  # ... and yaw error below this (degrees)
     gain_m: float = 1.0  # an added object counts as gained within this of its true place
     inliers_only: bool = True  # fuse merges only RANSAC's inliers (others are added)
+    # RANSAC's putative correspondences: "matched", CoID's matches (prob >= τ); or
+    # "received", every received node with its best own node, τ or not (RANSAC rejects
+    # the wrong ones by geometry; the fused list still merges only CoID's matches)
+    putative: str = "matched"
+
+
+PUTATIVE = ("matched", "received")
 
 
 class PoseInputs(NamedTuple):
@@ -75,7 +82,7 @@ class PairPose(NamedTuple):
     t_err: jax.Array  # [] float metres, ‖t_est − t_true‖ (meaningful where ok)
     yaw_err: jax.Array  # [] float radians in [0, π]
     ok: jax.Array  # [] bool an estimate exists
-    n_corr: jax.Array  # [] int32 correspondences (matched received nodes)
+    n_corr: jax.Array  # [] int32 correspondences RANSAC saw (`PoseOptions.putative`)
     n_inliers: jax.Array  # [] int32 RANSAC's best inlier count
     fusion: FusionQuality  # of the fused list with the estimated pose
 
@@ -114,9 +121,22 @@ def _pair_round(pair, inp, received, key, tau, opts: PoseOptions, match_kw) -> P
     return pose_from_match(pair, inp, received, m, key, opts)
 
 
-def solve_pose(inp: PoseInputs, m, key, opts: PoseOptions):
-    """The pose solve of one pair's match `m`: (correspondences, RANSAC estimate)."""
-    corr = correspondences_from_match(inp.ego_pos, inp.col_pos, m)
+def putative(m, received, opts: PoseOptions):
+    """`m` with `matched` the correspondences RANSAC sees (`opts.putative`): CoID's
+    matches, or every `received [O']` node that has a best own node (prob > 0)."""
+    if opts.putative not in PUTATIVE:
+        raise ValueError(f"unknown putative {opts.putative!r}; choose one of {PUTATIVE}")
+    if opts.putative == "matched":
+        return m
+    return m._replace(matched=jnp.asarray(received, bool) & (m.prob > 0))
+
+
+def solve_pose(inp: PoseInputs, m, key, opts: PoseOptions, received=None):
+    """The pose solve of one pair's match `m`: (correspondences, RANSAC estimate).
+    `received [O']`: the held collaborator nodes (needed by `putative="received"`)."""
+    if opts.putative != "matched" and received is None:
+        raise ValueError(f"putative {opts.putative!r} needs the received nodes")
+    corr = correspondences_from_match(inp.ego_pos, inp.col_pos, putative(m, received, opts))
     est = ransac_2d(
         corr.src,
         corr.dst,
@@ -133,9 +153,10 @@ def pose_from_match(
     emb: PairEmbeddings, inp: PoseInputs, received, m, key, opts: PoseOptions
 ) -> PairPose:
     """One pair, one round, from a collaborator -> ego match `m` of the `received [O]`
-    nodes by any matcher (ours, a baseline): correspondences, RANSAC, pose error, fused
-    list and quality. `emb`: masks and ids only; `inp`: one pair's `PoseInputs`."""
-    corr, est = solve_pose(inp, m, key, opts)
+    nodes by any matcher (ours, a baseline): correspondences (`putative`), RANSAC, pose
+    error, fused list (CoID's matches among RANSAC's inliers merged) and quality.
+    `emb`: masks and ids only; `inp`: one pair's `PoseInputs`."""
+    corr, est = solve_pose(inp, m, key, opts, received)
     true = relative_pose(inp.ego_pose, inp.col_pose)
     t_err, yaw_err = pose_error(est.pose, true)
     m_fuse = m._replace(matched=m.matched & est.inliers) if opts.inliers_only else m

@@ -48,19 +48,23 @@ SCENARIOS = C.SCENARIOS
 OURS = ("ours", "ours_ne", "random_sharing")  # one trained model
 METHODS = (*OURS, *pipeline.BASELINE_NAMES)
 POLICY = {"ours": "ours", "ours_ne": "ours_ne", "random_sharing": "random"}
+PUTATIVE_TEXT = {  # what RANSAC's correspondences are (--putative), in the notes
+    "matched": "CoID's matches",
+    "received": "every received node and its best own node (CoID's τ or not)",
+}
 FIELDS = (
     "scenario", "method", "seed", "pairs", "success_rate", "no_estimate_rate",
     "median_t_err_m", "median_yaw_err_deg", "success_by_rounds", "corr_per_pair",
     "inliers_per_pair", "duplicates_per_pair", "gained_per_pair", "added_per_pair",
     "merged_per_pair", "merged_correct_frac", "merged_err_m", "f1", "bis", "tau", "seconds",
-    "success_by_k", "success_grid", "inlier_m", "min_inliers",
+    "success_by_k", "success_grid", "inlier_m", "min_inliers", "putative",
 )  # fmt: skip
 SHOWN = (  # (column, header) of the Markdown tables
     ("success_rate", "pose success"),
     ("no_estimate_rate", "no estimate"),
     ("median_t_err_m", "median t err (m)"),
     ("median_yaw_err_deg", "median yaw err (°)"),
-    ("corr_per_pair", "matches/pair"),
+    ("corr_per_pair", "correspondences/pair"),
     ("duplicates_per_pair", "duplicates/pair"),
     ("gained_per_pair", "gained/pair"),
     ("merged_err_m", "merged err (m)"),
@@ -95,6 +99,10 @@ def parse(argv):
                    help="RANSAC inlier threshold, metres")  # fmt: skip
     p.add_argument("--min-inliers", type=int, default=pose_eval.PoseOptions().min_inliers,
                    help="fewer RANSAC inliers: no estimate")  # fmt: skip
+    p.add_argument("--putative", default=pose_eval.PoseOptions().putative,
+                   choices=pose_eval.PUTATIVE,
+                   help="RANSAC's correspondences: CoID's matches, or every received node "
+                        "with its best own node")  # fmt: skip
     p.add_argument(
         "--sweep-k",
         default="",
@@ -191,13 +199,19 @@ def _context(score: pipeline.Score, t0: float) -> dict:
 
 def _check_settings(rows, opts: pose_eval.PoseOptions, path) -> None:
     """A CSV holds rows of one RANSAC setting: rows kept from it (they record theirs;
-    rows from before the columns existed are taken as they are) must have this call's."""
-    got = {(float(r["inlier_m"]), int(r["min_inliers"])) for r in rows if r.get("inlier_m")}
-    want = (opts.inlier_m, opts.min_inliers)
+    rows from before the columns existed are taken as they are, and as "matched" where
+    they have no putative column) must have this call's."""
+    got = {
+        (float(r["inlier_m"]), int(r["min_inliers"]), r.get("putative") or "matched")
+        for r in rows
+        if r.get("inlier_m")
+    }
+    want = (opts.inlier_m, opts.min_inliers, opts.putative)
     if got - {want}:
         raise SystemExit(
-            f"{path} holds rows at RANSAC settings {sorted(got)} (inlier m, min inliers), this "
-            f"call's are {want}: pass them (--inlier-m, --min-inliers) or another --tag"
+            f"{path} holds rows at RANSAC settings {sorted(got)} (inlier m, min inliers, "
+            f"putatives), this call's are {want}: pass them (--inlier-m, --min-inliers, "
+            "--putative) or another --tag"
         )
 
 
@@ -207,9 +221,14 @@ def options(args) -> pose_eval.PoseOptions:
     default = pose_eval.PoseOptions()
     inlier_m = getattr(args, "inlier_m", default.inlier_m)
     min_inliers = getattr(args, "min_inliers", default.min_inliers)
+    putative = getattr(args, "putative", default.putative)
     if not inlier_m > 0 or min_inliers < 2:
         raise SystemExit(f"--inlier-m {inlier_m} must be > 0 and --min-inliers {min_inliers} >= 2")
-    return default._replace(inlier_m=float(inlier_m), min_inliers=int(min_inliers))
+    if putative not in pose_eval.PUTATIVE:
+        raise SystemExit(f"--putative {putative!r}: choose one of {pose_eval.PUTATIVE}")
+    return default._replace(
+        inlier_m=float(inlier_m), min_inliers=int(min_inliers), putative=putative
+    )
 
 
 def ours_rows(
@@ -256,7 +275,8 @@ def ours_rows(
         )  # fmt: skip
         score = pipeline.score(emb, cfg, policy=pol, split=split, seed=seed, tau=tau)
         extra = _context(score, t1) | (_sweep(g, ks) if ks else {})
-        extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers}
+        extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers,
+                  "putative": opts.putative}  # fmt: skip
         rows[name] = row_from_metrics(pose_tally.metrics_from_grid(g, opts), extra)
         log(f"    {name}: pose success {rows[name]['success_rate']:.3f} (tau {tau.value:.3f})")
     return rows
@@ -279,7 +299,8 @@ def baseline_row(
     )  # fmt: skip
     score = pipeline.score(b, cfg, splits, split=split, seed=seed, tau=tau)
     extra = _context(score, t0) | (_sweep(g, ks) if ks else {})
-    extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers}
+    extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers,
+                  "putative": opts.putative}  # fmt: skip
     row = row_from_metrics(pose_tally.metrics_from_grid(g, opts), extra)
     log(f"    {name} (seed {seed}): {row['seconds']:.0f} s, pose success {row['success_rate']:.3f}")
     return row
@@ -413,7 +434,8 @@ def main(argv=None) -> int:
             f"training counted in its first row): {_total_minutes(rows):.1f} min; sizes: "
             f"{sizes}. Scored on the {args.split} split. Collaborator -> ego, "
             f"k = 4 nodes per round, R = 3 rounds, after the last round; RANSAC inliers within "
-            f"{args.inlier_m:g} m, at least {args.min_inliers} (else no estimate); success = "
+            f"{args.inlier_m:g} m, at least {args.min_inliers} (else no estimate), from "
+            f"{PUTATIVE_TEXT[args.putative]}; success = "
             "translation error < 1 m and yaw error < 5° (no estimate = failure); medians over "
             "the pairs with an estimate; mean ± std over training seeds; fusion counts per "
             "scored pair."

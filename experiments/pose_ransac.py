@@ -5,13 +5,14 @@
     python experiments/pose_ransac.py --quick --runs pose-quick   # tiny smoke version
 
 For every scenario, training seed and setting (inlier threshold in metres × minimum
-inliers): our finished model from its run folder (`--runs TAG`, Table I's; never
-retrained: a missing or unfinished run stops the script), τ chosen on the validation
-run as experiments/pose.py chooses it, then the pose success on the **validation** run
-of ours and of random sharing (the same model and matcher, random query nodes). The
-test runs are not read. The setting with the best mean ours success over the scenarios
-and seeds is the one to score the test runs with: `pose.py --inlier-m X --min-inliers
-N`. Writes experiments/results/{tag}.{csv,md} (tag: pose_ransac / pose_ransac-quick).
+inliers × putative correspondences, `--putative matched,received`): our finished model
+from its run folder (`--runs TAG`, Table I's; never retrained: a missing or unfinished
+run stops the script), τ chosen on the validation run as experiments/pose.py chooses
+it, then the pose success on the **validation** run of ours and of random sharing (the
+same model and matcher, random query nodes). The test runs are not read. The setting
+with the best mean ours success over the scenarios and seeds is the one to score the
+test runs with: `pose.py --inlier-m X --min-inliers N --putative P`. Writes
+experiments/results/{tag}.{csv,md} (tag: pose_ransac / pose_ransac-quick).
 """
 
 from __future__ import annotations
@@ -24,11 +25,11 @@ import _common as C
 import pose as P
 
 from acoid_jax import cli, pipeline
-from acoid_jax.pose_eval import PoseOptions
+from acoid_jax.pose_eval import PUTATIVE, PoseOptions
 
 FIELDS = (
-    "scenario", "seed", "inlier_m", "min_inliers", "ours_success", "random_success", "ratio",
-    "ours_no_estimate", "random_no_estimate", "ours_inliers_per_pair", "tau",
+    "scenario", "seed", "inlier_m", "min_inliers", "putative", "ours_success", "random_success",
+    "ratio", "ours_no_estimate", "random_no_estimate", "ours_inliers_per_pair", "tau",
 )  # fmt: skip
 
 
@@ -39,13 +40,15 @@ def parse(argv):
     p.add_argument("--runs", required=True, help="run folders under WORK/runs/ (ours' finished)")
     p.add_argument("--inlier-m", default="0.5,1,1.5,2,3", help="inlier thresholds, metres")
     p.add_argument("--min-inliers", default="3", help="minimum inlier counts")
+    p.add_argument("--putative", default="matched",
+                   help=f"RANSAC's correspondences, any of {','.join(PUTATIVE)}")  # fmt: skip
     p.add_argument("--tag", default=None, help="output name (default pose_ransac[-quick])")
     C.add_datasets_flag(p)
     return C.parse(p, argv)
 
 
 def settings(args) -> list[PoseOptions]:
-    """Every (inlier threshold, minimum inliers) of the grid, as PoseOptions."""
+    """Every (putatives, inlier threshold, minimum inliers) of the grid, as PoseOptions."""
     try:
         ms = [float(x) for x in args.inlier_m.split(",") if x]
         ns = [int(x) for x in args.min_inliers.split(",") if x]
@@ -53,7 +56,10 @@ def settings(args) -> list[PoseOptions]:
         raise SystemExit(f"--inlier-m / --min-inliers: expected numbers ({err})") from None
     if not ms or not ns or min(ms) <= 0 or min(ns) < 2:
         raise SystemExit("--inlier-m needs thresholds > 0, --min-inliers counts >= 2")
-    return [PoseOptions(inlier_m=m, min_inliers=n) for n in ns for m in ms]
+    ps = [x for x in getattr(args, "putative", "matched").split(",") if x]
+    if not ps or set(ps) - set(PUTATIVE):
+        raise SystemExit(f"--putative {ps}: choose from {', '.join(PUTATIVE)}")
+    return [PoseOptions(inlier_m=m, min_inliers=n, putative=q) for q in ps for n in ns for m in ms]
 
 
 def row(scen: str, seed: int, opts: PoseOptions, got: dict) -> dict:
@@ -64,6 +70,7 @@ def row(scen: str, seed: int, opts: PoseOptions, got: dict) -> dict:
         "seed": seed,
         "inlier_m": opts.inlier_m,
         "min_inliers": opts.min_inliers,
+        "putative": opts.putative,
         "ours_success": ours["success_rate"],
         "random_success": rand["success_rate"],
         "ratio": ratio,
@@ -74,11 +81,11 @@ def row(scen: str, seed: int, opts: PoseOptions, got: dict) -> dict:
     }
 
 
-def best(rows: list[dict]) -> tuple[float, int, float]:
-    """(inlier_m, min_inliers, mean ours success) with the best mean over every
+def best(rows: list[dict]) -> tuple[float, int, str, float]:
+    """(inlier_m, min_inliers, putative, mean ours success) with the best mean over every
     scenario and seed; ties keep the default's setting, then the earlier one."""
     default = PoseOptions()
-    keys = list(dict.fromkeys((float(r["inlier_m"]), int(r["min_inliers"])) for r in rows))
+    keys = list(dict.fromkeys(_key(r) for r in rows))
     mean = {
         k: sum(float(r["ours_success"]) for r in rows if _key(r) == k)
         / sum(1 for r in rows if _key(r) == k)
@@ -86,30 +93,32 @@ def best(rows: list[dict]) -> tuple[float, int, float]:
     }
     top = max(mean.values())
     tied = [k for k in keys if mean[k] == top]
-    own = (default.inlier_m, default.min_inliers)
+    own = (default.inlier_m, default.min_inliers, default.putative)
     return (*(own if own in tied else tied[0]), top)
 
 
-def _key(r: dict) -> tuple[float, int]:
-    return float(r["inlier_m"]), int(r["min_inliers"])
+def _key(r: dict) -> tuple[float, int, str]:
+    return float(r["inlier_m"]), int(r["min_inliers"]), r.get("putative") or "matched"
 
 
 def markdown(rows: list[dict], note: str) -> str:
     lines = ["# RANSAC's settings on the validation runs (issue 15)", "", note, ""]
-    lines += ["| scenario | seed | inlier m | min inliers | ours success | random success "
-              "| ours / random | ours no estimate |"]  # fmt: skip
-    lines += ["|---|---|---|---|---|---|---|---|"]
+    lines += ["| scenario | seed | putatives | inlier m | min inliers | ours success "
+              "| random success | ours / random | ours no estimate |"]  # fmt: skip
+    lines += ["|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
-            f"| {r['scenario']} | {r['seed']} | {float(r['inlier_m']):g} | {r['min_inliers']} "
+            f"| {r['scenario']} | {r['seed']} | {_key(r)[2]} | {float(r['inlier_m']):g} "
+            f"| {r['min_inliers']} "
             f"| {float(r['ours_success']):.4f} | {float(r['random_success']):.4f} "
             f"| {float(r['ratio']):.2f} | {float(r['ours_no_estimate']):.4f} |"
         )
     if rows:
-        m, n, top = best(rows)
-        lines += ["", f"Best mean ours success on validation: inlier {m:g} m, min inliers {n} "
-                  f"({top:.4f}); default {PoseOptions().inlier_m:g} m, "
-                  f"{PoseOptions().min_inliers}."]  # fmt: skip
+        m, n, q, top = best(rows)
+        d = PoseOptions()
+        lines += ["", f"Best mean ours success on validation: {q} putatives, inlier {m:g} m, "
+                  f"min inliers {n} ({top:.4f}); default {d.putative}, {d.inlier_m:g} m, "
+                  f"{d.min_inliers}."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -137,7 +146,7 @@ def main(argv=None) -> int:
                 )  # fmt: skip
                 rows.append(row(scen, seed, opts, got))
                 r = rows[-1]
-                what = f"inlier {opts.inlier_m:g} m, min {opts.min_inliers}"
+                what = f"{opts.putative}, inlier {opts.inlier_m:g} m, min {opts.min_inliers}"
                 print(f"[{scen}] seed {seed}, {what}: ours {r['ours_success']:.3f}, "
                       f"random {r['random_success']:.3f}")  # fmt: skip
     note = (

@@ -67,6 +67,15 @@ def test_oracle_recovers_the_exact_pose_and_fuses_every_shared_object(ds):
     five = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 0.5, k_max=O,
                               options=PoseOptions(min_inliers=5))  # fmt: skip
     assert bpose.n_traces() == before and five["no_estimate_rate"] == 1.0
+    # "received" putatives: τ above every probability leaves CoID no match, and RANSAC still
+    # places the collaborator from the received nodes (the oracle gives the others 0: none
+    # of them is a putative); the fused list merges CoID's matches only
+    strict = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 1.5, k_max=O)
+    recv = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 1.5, k_max=O,
+                              options=PoseOptions(putative="received"))  # fmt: skip
+    assert strict["no_estimate_rate"] == 1.0 and strict["correspondences_per_pair"] == 0.0
+    assert recv["success_rate"] == 1.0 and recv["correspondences_per_pair"] == 4.0
+    assert recv["fusion"]["n_merged"] == 0 and recv["median_t_err_m"] < 1e-3
 
 
 def test_ours_and_the_oracle_baseline_agree_when_everything_is_shared(ds):

@@ -448,10 +448,13 @@ def test_pose_ransac_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
     """RANSAC's settings scored on the validation run with Table I's finished model: one
     row per setting, ours and random sharing; a run folder that is not there stops it."""
     args = ["--quick", "--scenarios", "normal-1", "--seconds", "6", "--steps", "3"]
-    args += ["--runs", "table1-quick", "--inlier-m", "1,2", "--work", work, "--out", tmp_path]
+    args += ["--runs", "table1-quick", "--inlier-m", "1,2", "--putative", "matched,received"]
+    args += ["--work", work, "--out", tmp_path]
     out = call("pose_ransac.py", *args, monkeypatch=monkeypatch, capsys=capsys)
     got = rows(tmp_path / "pose_ransac-quick.csv")
-    assert [(r["inlier_m"], r["min_inliers"]) for r in got] == [("1.0", "3"), ("2.0", "3")]
+    assert [(r["putative"], r["inlier_m"], r["min_inliers"]) for r in got] == [
+        (q, m, "3") for q in ("matched", "received") for m in ("1.0", "2.0")
+    ]
     for r in got:
         assert 0.0 <= float(r["ours_success"]) <= 1.0 and 0.0 <= float(r["random_success"]) <= 1
     assert "Best mean ours success on validation" in out
@@ -492,12 +495,19 @@ def test_pose_ransac_best_setting_and_bad_grids(monkeypatch):
         {"inlier_m": m, "min_inliers": 3, "ours_success": s}
         for m, s in ((0.5, 0.2), (1.0, 0.4), (2.0, 0.4), (0.5, 0.3), (1.0, 0.3), (2.0, 0.5))
     ]
-    assert R.best(rows_) == (2.0, 3, pytest.approx(0.45))
+    assert R.best(rows_) == (2.0, 3, "matched", pytest.approx(0.45))  # no column: matched
     default = R.PoseOptions().inlier_m
     tie = [{"inlier_m": m, "min_inliers": 3, "ours_success": 0.5} for m in (0.5, default)]
     assert R.best(tie)[:2] == (default, 3)  # the default's setting
+    both = [{"inlier_m": 3.0, "min_inliers": 3, "putative": q, "ours_success": s}
+            for q, s in (("matched", 0.4), ("received", 0.5))]  # fmt: skip
+    assert R.best(both)[2:] == ("received", pytest.approx(0.5))
     p = R.parse(["--runs", "x", "--inlier-m", "1,2", "--min-inliers", "3,4"])
     assert [(o.inlier_m, o.min_inliers) for o in R.settings(p)] == [(1, 3), (2, 3), (1, 4), (2, 4)]
+    p = R.parse(["--runs", "x", "--inlier-m", "3", "--putative", "matched,received"])
+    assert [o.putative for o in R.settings(p)] == ["matched", "received"]
     for bad in (["--inlier-m", "0"], ["--inlier-m", "a"], ["--min-inliers", "1"]):
         with pytest.raises(SystemExit, match="inlier"):
             R.settings(R.parse(["--runs", "x", *bad]))
+    with pytest.raises(SystemExit, match="putative"):
+        R.settings(R.parse(["--runs", "x", "--putative", "matched,all"]))

@@ -71,11 +71,18 @@ def test_pose_smoke(tmp_path):
 
 def test_pose_csv_keeps_one_ransac_setting(monkeypatch):
     """Rows kept from a CSV must be of this call's RANSAC setting (rows from before the
-    columns existed are taken as they are): a call at another setting is a clear error."""
+    columns existed are taken as they are, as "matched" putatives): a call at another
+    setting is a clear error."""
     from _scripts import load
 
     P = load("pose.py", monkeypatch)
     opts = P.pose_eval.PoseOptions(inlier_m=3.0, min_inliers=3)
     P._check_settings([{"inlier_m": "3.0", "min_inliers": "3"}, {"seed": "0"}], opts, "x.csv")
-    with pytest.raises(SystemExit, match=r"x.csv holds rows at RANSAC settings \[\(1.0, 3\)\]"):
+    with pytest.raises(SystemExit, match=r"x.csv holds rows at RANSAC settings \[\(1.0, 3, 'm"):
         P._check_settings([{"inlier_m": "1.0", "min_inliers": "3"}], opts, "x.csv")
+    # rows without a putative column are "matched": a "received" call does not keep them
+    recv = opts._replace(putative="received")
+    P._check_settings([{"inlier_m": "3.0", "min_inliers": "3", "putative": "received"}], recv,
+                      "x.csv")  # fmt: skip
+    with pytest.raises(SystemExit, match="--putative"):
+        P._check_settings([{"inlier_m": "3.0", "min_inliers": "3"}], recv, "x.csv")

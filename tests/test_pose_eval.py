@@ -142,6 +142,33 @@ def test_ransac_settings_are_arguments_of_one_program(ds):
     assert five["no_estimate_rate"] == 1.0 and five["success_rate"] == 0.0
 
 
+def test_received_putatives_recover_the_pose_that_tau_rejects(ds):
+    """τ above every probability: CoID matches nothing, so the matched putatives give no
+    estimate; with every received node as a putative (its best ego node) RANSAC keeps the
+    4 shared objects and drops the collaborator-only one (its best ego node is arbitrary),
+    and the pose is exact. The fused list merges CoID's matches only: none here."""
+    d, pairs = ds
+    strict = 1.0 - 1e-6
+    narrow = PoseOptions(inlier_m=0.5)
+    recv = narrow._replace(putative="received")
+    kw = dict(options=narrow, **MATCH)
+    matched = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", strict, **kw)
+    got = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", strict, **{**kw, "options": recv})
+    assert matched["no_estimate_rate"] == 1.0 and matched["correspondences_per_pair"] == 0.0
+    assert got["success_rate"] == 1.0 and got["median_t_err_m"] < 1e-3
+    assert got["correspondences_per_pair"] == 5.0 and got["inliers_per_pair"] == 4.0
+    assert got["fusion"]["n_merged"] == 0
+    # at the usual τ the same pose, the same merged rows, one more putative a pair
+    base = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **kw)
+    same = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **{**kw, "options": recv})
+    assert same["success_rate"] == base["success_rate"] == 1.0
+    assert same["inliers_per_pair"] == base["inliers_per_pair"] == 4.0
+    assert same["correspondences_per_pair"] == base["correspondences_per_pair"] + 1
+    assert same["fusion"] == base["fusion"]
+    with pytest.raises(ValueError, match="unknown putative"):
+        pose_eval.pose_metrics(d, pairs, [O], "ours", TAU, options=PoseOptions(putative="all"))
+
+
 def test_grid_over_budgets_and_rounds(ds, tmp_path):
     """Budget 2 per round: the collaborator has sent 2 nodes after rounds 1-2 (< 3 inliers:
     no estimate) and 4 after round 3; `ours` sends the 4 shared objects first (closest to
