@@ -463,6 +463,35 @@ def test_pose_ransac_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
              monkeypatch=monkeypatch, capsys=capsys)  # fmt: skip
 
 
+def test_pose_bound_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
+    """Ours, random sharing, the covisible-first oracle and every node shared, with Table
+    I's finished model: the three selectors send as many nodes, the oracle receives at
+    least as many covisible ones as either, "all" receives every covisible node; a run
+    folder that is not there stops it."""
+    args = ["--quick", "--scenarios", "normal-1", "--seconds", "6", "--steps", "3"]
+    args += ["--runs", "table1-quick", "--work", work, "--out", tmp_path]
+    out = call("pose_bound.py", *args, monkeypatch=monkeypatch, capsys=capsys)
+    got = rows(tmp_path / "pose_bound-quick.csv")
+    assert [(r["putative"], r["selector"]) for r in got] == [
+        (q, s) for q in ("matched", "received") for s in ("ours", "random", "oracle", "all")
+    ]
+    for q in ("matched", "received"):
+        by = {r["selector"]: r for r in got if r["putative"] == q}
+        f = {s: {k: float(v) for k, v in r.items() if k in ("success_rate", "sent",
+             "covisible_received", "covisible")} for s, r in by.items()}  # fmt: skip
+        assert all(0.0 <= x["success_rate"] <= 1.0 for x in f.values())
+        assert f["ours"]["sent"] == f["random"]["sent"] == f["oracle"]["sent"] > 0
+        assert f["all"]["sent"] >= f["oracle"]["sent"]
+        cov = f["all"]["covisible"]
+        assert f["all"]["covisible_received"] == cov > 0
+        for s in ("ours", "random"):
+            assert f[s]["covisible_received"] <= f["oracle"]["covisible_received"] <= cov
+    assert "| oracle |" in out
+    with pytest.raises(SystemExit, match="--runs"):
+        call("pose_bound.py", *args[:-6], "--runs", "nope", "--work", work, "--out", tmp_path,
+             monkeypatch=monkeypatch, capsys=capsys)  # fmt: skip
+
+
 def test_pose_split_val_scores_a_baseline_on_validation(work, table1_quick, tmp_path,
                                                          monkeypatch, capsys):  # fmt: skip
     """`pose.py --split val` for a baseline: Table I's finished GCN-GM is loaded (nothing
