@@ -60,8 +60,10 @@ class PoseOptions(NamedTuple):
     inliers_only: bool = True  # fuse merges only RANSAC's inliers (others are added)
     # RANSAC's putative correspondences: "matched", CoID's matches (prob >= τ); or
     # "received", every received node with its best own node, τ or not (RANSAC rejects
-    # the wrong ones by geometry; the fused list still merges only CoID's matches)
-    putative: str = "matched"
+    # the wrong ones by geometry; the fused list still merges only CoID's matches).
+    # "received" since session 24, chosen on the validation runs of all four scenarios
+    # at k = 2, 4, 8 (experiments/README.md)
+    putative: str = "received"
 
 
 PUTATIVE = ("matched", "received")

@@ -113,12 +113,12 @@ def coid_rounds_program(policy: str, k_max, lam: float, match_items: tuple):
 def solve_program(opts: pose_eval.PoseOptions):
     """jit(vmap(correspondences_from_match -> ransac_2d)): the solve of `pose_from_match`."""
 
-    def one(inp, m, key):
-        return pose_eval.solve_pose(inp, m, key, opts)[1]
+    def one(inp, m, received, key):
+        return pose_eval.solve_pose(inp, m, key, opts, received)[1]
 
-    def run(inputs, matches, keys):
+    def run(inputs, matches, received, keys):
         tracing.count(_key("P"))
-        return jax.vmap(one)(inputs, matches, keys)
+        return jax.vmap(one)(inputs, matches, received, keys)
 
     return jax.jit(run)
 
@@ -319,7 +319,7 @@ def main(argv=None) -> int:
         "E": lambda: embed_fn(params, ego, col),
         "E_split": lambda: embedding.embed_split(params, cfg.model, test, args.embed_batch),
         "C": lambda: sweep_fn(pairs, b, key, tau_a),
-        "P": lambda: solve_fn(inputs, m_last, rkeys),
+        "P": lambda: solve_fn(inputs, m_last, recv_last, rkeys),
         "P_eval": lambda: peval_fn(pairs, inputs, recv_last, m_last, rkeys),
         "F": lambda: fused_fn(pairs, inputs, b, key, tau_a),
         "F0": lambda: twin_fn(pairs, b, key, tau_a),
@@ -393,7 +393,7 @@ def main(argv=None) -> int:
     per_round = {"P/(E+C)": [float(x) for x in np.percentile(r_ec, [0, 25, 50, 75, 100])]}
 
     # sanity: F0 -> P reproduces the fused program's last round; the pose success
-    est = jax.tree.map(np.asarray, solve_fn(inputs, m_last, rkeys))
+    est = jax.tree.map(np.asarray, solve_fn(inputs, m_last, recv_last, rkeys))
     n_corr = np.asarray(m_last.matched).sum(-1)
     sanity = dict(
         corr_per_pair=float(n_corr.mean()),

@@ -40,7 +40,7 @@ def parse(argv):
     p.add_argument("--runs", required=True, help="run folders under WORK/runs/ (ours' finished)")
     p.add_argument("--inlier-m", default="0.5,1,1.5,2,3", help="inlier thresholds, metres")
     p.add_argument("--min-inliers", default="3", help="minimum inlier counts")
-    p.add_argument("--putative", default="matched",
+    p.add_argument("--putative", default=PoseOptions().putative,
                    help=f"RANSAC's correspondences, any of {','.join(PUTATIVE)}")  # fmt: skip
     p.add_argument("--tag", default=None, help="output name (default pose_ransac[-quick])")
     C.add_datasets_flag(p)

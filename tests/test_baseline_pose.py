@@ -70,7 +70,8 @@ def test_oracle_recovers_the_exact_pose_and_fuses_every_shared_object(ds):
     # "received" putatives: τ above every probability leaves CoID no match, and RANSAC still
     # places the collaborator from the received nodes (the oracle gives the others 0: none
     # of them is a putative); the fused list merges CoID's matches only
-    strict = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 1.5, k_max=O)
+    strict = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 1.5, k_max=O,
+                                options=PoseOptions(putative="matched"))  # fmt: skip
     recv = bpose.pose_metrics(ORACLE, None, None, ds, [O, O, O], 1.5, k_max=O,
                               options=PoseOptions(putative="received"))  # fmt: skip
     assert strict["no_estimate_rate"] == 1.0 and strict["correspondences_per_pair"] == 0.0
@@ -83,8 +84,10 @@ def test_ours_and_the_oracle_baseline_agree_when_everything_is_shared(ds):
     (oracle probabilities): identical metrics when every node is shared."""
     from test_pose_eval import MATCH, TAU, _perfect
 
-    ours = pose_eval.pose_metrics(ds, _perfect(ds), [O, O], "random", TAU, seed=2, **MATCH)
-    base = bpose.pose_metrics(ORACLE, None, None, ds, [O, O], TAU, seed=2, k_max=O)
+    opts = PoseOptions(putative="matched")  # the oracle gives non-covisible nodes 0: no putative
+    ours = pose_eval.pose_metrics(ds, _perfect(ds), [O, O], "random", TAU, seed=2, options=opts,
+                                  **MATCH)  # fmt: skip
+    base = bpose.pose_metrics(ORACLE, None, None, ds, [O, O], TAU, seed=2, k_max=O, options=opts)
     for k in ("success_rate", "no_estimate_rate", "correspondences_per_pair", "fusion"):
         assert ours[k] == pytest.approx(base[k], abs=1e-4), k
 

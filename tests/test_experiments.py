@@ -526,7 +526,9 @@ def test_pose_ransac_best_setting_and_bad_grids(monkeypatch):
     ]
     assert R.best(rows_) == (2.0, 3, "matched", pytest.approx(0.45))  # no column: matched
     default = R.PoseOptions().inlier_m
-    tie = [{"inlier_m": m, "min_inliers": 3, "ours_success": 0.5} for m in (0.5, default)]
+    own = R.PoseOptions().putative
+    tie = [{"inlier_m": m, "min_inliers": 3, "putative": own, "ours_success": 0.5}
+           for m in (0.5, default)]  # fmt: skip
     assert R.best(tie)[:2] == (default, 3)  # the default's setting
     both = [{"inlier_m": 3.0, "min_inliers": 3, "putative": q, "ours_success": s}
             for q, s in (("matched", 0.4), ("received", 0.5))]  # fmt: skip

@@ -76,7 +76,7 @@ def test_pose_csv_keeps_one_ransac_setting(monkeypatch):
     from _scripts import load
 
     P = load("pose.py", monkeypatch)
-    opts = P.pose_eval.PoseOptions(inlier_m=3.0, min_inliers=3)
+    opts = P.pose_eval.PoseOptions(inlier_m=3.0, min_inliers=3, putative="matched")
     P._check_settings([{"inlier_m": "3.0", "min_inliers": "3"}, {"seed": "0"}], opts, "x.csv")
     with pytest.raises(SystemExit, match=r"x.csv holds rows at RANSAC settings \[\(1.0, 3, 'm"):
         P._check_settings([{"inlier_m": "1.0", "min_inliers": "3"}], opts, "x.csv")

@@ -106,8 +106,11 @@ def test_ground_truth_matches_the_detections(ds):
 def test_perfect_embeddings_give_exact_poses_and_no_estimate_without_budget(ds):
     d, pairs = ds
     before = pose_eval.n_traces()
-    full = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **MATCH)
-    none = pose_eval.pose_metrics(d, pairs, [0, 0, 0], "ours", 0.3, **MATCH)
+    # CoID's matches as putatives: 4 exact correspondences a pair (the default, every
+    # received node, is tested below)
+    kw = dict(options=PoseOptions(putative="matched"), **MATCH)
+    full = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **kw)
+    none = pose_eval.pose_metrics(d, pairs, [0, 0, 0], "ours", 0.3, **kw)
     assert pose_eval.n_traces() - before == 1  # two budgets and two τ: one program
     assert full["success_rate"] == 1.0 and full["no_estimate_rate"] == 0.0
     assert full["median_t_err_m"] < 1e-3 and full["median_yaw_err_deg"] < 1e-2
@@ -125,16 +128,17 @@ def test_perfect_embeddings_give_exact_poses_and_no_estimate_without_budget(ds):
 
 
 def test_ransac_settings_are_arguments_of_one_program(ds):
-    """Every node shared: 4 exact correspondences a pair. At least 4 inliers: every pose;
-    at least 5: no estimate; a narrower inlier threshold: every pose. RANSAC's settings are
-    traced, so the three share the default's program."""
+    """Every node shared, CoID's matches as putatives: 4 exact correspondences a pair. At
+    least 4 inliers: every pose; at least 5: no estimate; a narrower inlier threshold:
+    every pose. RANSAC's settings are traced, so the three share one program."""
     d, pairs = ds
-    pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, **MATCH)
+    matched = PoseOptions(putative="matched")
+    pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, options=matched, **MATCH)
     before = pose_eval.n_traces()
     got = {
         opts: pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", TAU, options=opts, **MATCH)
-        for opts in (PoseOptions(min_inliers=4), PoseOptions(min_inliers=5),
-                     PoseOptions(inlier_m=0.5))
+        for opts in (matched._replace(min_inliers=4), matched._replace(min_inliers=5),
+                     matched._replace(inlier_m=0.5))
     }  # fmt: skip
     assert pose_eval.n_traces() == before
     four, five, narrow = got.values()
@@ -149,7 +153,7 @@ def test_received_putatives_recover_the_pose_that_tau_rejects(ds):
     and the pose is exact. The fused list merges CoID's matches only: none here."""
     d, pairs = ds
     strict = 1.0 - 1e-6
-    narrow = PoseOptions(inlier_m=0.5)
+    narrow = PoseOptions(inlier_m=0.5, putative="matched")
     recv = narrow._replace(putative="received")
     kw = dict(options=narrow, **MATCH)
     matched = pose_eval.pose_metrics(d, pairs, [O, O, O], "ours", strict, **kw)
