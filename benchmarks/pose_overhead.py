@@ -394,7 +394,7 @@ def main(argv=None) -> int:
 
     # sanity: F0 -> P reproduces the fused program's last round; the pose success
     est = jax.tree.map(np.asarray, solve_fn(inputs, m_last, recv_last, rkeys))
-    n_corr = np.asarray(m_last.matched).sum(-1)
+    n_corr = np.asarray(pose_eval.putative(m_last, recv_last, opts).matched).sum(-1)
     sanity = dict(
         corr_per_pair=float(n_corr.mean()),
         inliers_per_pair=float(est.n_inliers.mean()),

@@ -231,6 +231,19 @@ def options(args) -> pose_eval.PoseOptions:
     )
 
 
+def ours_embedded(cfg, splits, out: Path, seed: int, split: str, require_run: bool):
+    """Ours fitted (`require_run`: the finished run in `out` loaded, or the script stops)
+    and embedded on val and `split`: (Embedded, τ chosen on val with policy "ours")."""
+    if require_run:
+        why = run_folders.ours_status(out, config_lib.update(cfg, "train", "seed", seed),
+                                      splits["train"])  # fmt: skip
+        if why:
+            raise SystemExit(f"--runs: {why} (it would be retrained there)")
+    ours = pipeline.fit("ours", cfg, splits, seed=seed, out=out)
+    emb = pipeline.embed(ours, cfg, splits, sorted({"val", split}))
+    return emb, pipeline.choose_tau(emb, cfg, seed=seed)
+
+
 def ours_rows(
     cfg,
     splits,
@@ -248,15 +261,9 @@ def ours_rows(
     chosen with policy "random"), scored on `split` with the RANSAC settings `opts`;
     `ks`: the bandwidth sweep."""
     t0 = time.perf_counter()
-    if require_run:
-        why = run_folders.ours_status(out, config_lib.update(cfg, "train", "seed", seed),
-                                      splits["train"])  # fmt: skip
-        if why:
-            raise SystemExit(f"--runs: {why} (it would be retrained there)")
-    ours = pipeline.fit("ours", cfg, splits, seed=seed, out=out)
-    emb = pipeline.embed(ours, cfg, splits, sorted({"val", split}))
+    emb, tau_ours = ours_embedded(cfg, splits, out, seed, split, require_run)
     log(f"    ours (seed {seed}): trained in {time.perf_counter() - t0:.0f} s")
-    taus = {"ours": pipeline.choose_tau(emb, cfg, seed=seed)}
+    taus = {"ours": tau_ours}
     rand_cfg = config_lib.update(cfg, "sharing", "policy", "random")
     match_kw = coid_eval.match_options(cfg.eval.matcher, cfg.eval.scale)
     budgets = pipeline.operating_point(cfg)
@@ -300,7 +307,7 @@ def baseline_row(
     score = pipeline.score(b, cfg, splits, split=split, seed=seed, tau=tau)
     extra = _context(score, t0) | (_sweep(g, ks) if ks else {})
     extra |= {"inlier_m": opts.inlier_m, "min_inliers": opts.min_inliers,
-                  "putative": opts.putative}  # fmt: skip
+              "putative": opts.putative}  # fmt: skip
     row = row_from_metrics(pose_tally.metrics_from_grid(g, opts), extra)
     log(f"    {name} (seed {seed}): {row['seconds']:.0f} s, pose success {row['success_rate']:.3f}")
     return row

@@ -32,9 +32,9 @@ import _common as C
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pose as P
 
-from acoid_jax import cli, coid_eval, pipeline, pose_eval, run_folders, sharing
-from acoid_jax import config as config_lib
+from acoid_jax import cli, coid_eval, pipeline, pose_eval, sharing
 
 SELECTORS = ("ours", "random", "oracle", "all")
 FIELDS = ("scenario", "seed", "split", "putative", "selector", "pairs", "success_rate",
@@ -97,13 +97,8 @@ def pair_outcome(pair, inp, key, selector, budgets, tau, opts, k_max, lam, match
 
 def rows_for(cfg, splits, run: Path, seed: int, split: str, putatives) -> list[dict]:
     """One row per (putatives, selector) for our finished model in `run`."""
-    why = run_folders.ours_status(run, config_lib.update(cfg, "train", "seed", seed),
-                                  splits["train"])  # fmt: skip
-    if why:
-        raise SystemExit(f"--runs: {why}")
-    ours = pipeline.fit("ours", cfg, splits, seed=seed, out=run)
-    emb = pipeline.embed(ours, cfg, splits, sorted({"val", split}))
-    tau = pipeline.choose_tau(emb, cfg, seed=seed).value
+    emb, tau = P.ours_embedded(cfg, splits, run, seed, split, require_run=True)
+    tau = tau.value
     pairs, inp = emb.pairs[split], pose_eval.pose_inputs(splits[split])
     budgets = jnp.asarray(pipeline.operating_point(cfg))
     match_kw = coid_eval.match_options(cfg.eval.matcher, cfg.eval.scale)

@@ -56,7 +56,7 @@ def settings(args) -> list[PoseOptions]:
         raise SystemExit(f"--inlier-m / --min-inliers: expected numbers ({err})") from None
     if not ms or not ns or min(ms) <= 0 or min(ns) < 2:
         raise SystemExit("--inlier-m needs thresholds > 0, --min-inliers counts >= 2")
-    ps = [x for x in getattr(args, "putative", "matched").split(",") if x]
+    ps = [x for x in getattr(args, "putative", PoseOptions().putative).split(",") if x]
     if not ps or set(ps) - set(PUTATIVE):
         raise SystemExit(f"--putative {ps}: choose from {', '.join(PUTATIVE)}")
     return [PoseOptions(inlier_m=m, min_inliers=n, putative=q) for q in ps for n in ns for m in ms]
