@@ -62,7 +62,8 @@ class PoseOptions(NamedTuple):
     # "received", every received node with its best own node, τ or not (RANSAC rejects
     # the wrong ones by geometry; the fused list still merges only CoID's matches).
     # "received" since session 24, chosen on the validation runs of all four scenarios
-    # at k = 2, 4, 8 (experiments/README.md)
+    # at the operating point k = 4; ahead at k = 2 too, and at k = 8 but on crowd
+    # (experiments/README.md)
     putative: str = "received"
 
 
