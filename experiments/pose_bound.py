@@ -35,6 +35,8 @@ import numpy as np
 import pose as P
 
 from acoid_jax import cli, coid_eval, pipeline, pose_eval, sharing
+from acoid_jax.graph import same_object
+from acoid_jax.pose import pose_success
 
 SELECTORS = ("ours", "random", "oracle", "all")
 FIELDS = ("scenario", "seed", "split", "putative", "selector", "pairs", "success_rate",
@@ -59,9 +61,7 @@ def parse(argv):
 
 def covisible(pair) -> jax.Array:
     """`[O]` bool: the collaborator's valid current-frame nodes the ego also sees."""
-    col, ego = pair.col, pair.ego
-    ego_ids = jnp.where(ego.mask, ego.obj, -2)
-    return col.mask & (col.obj >= 0) & (col.obj[:, None] == ego_ids[None, :]).any(1)
+    return same_object(pair.ego.obj, pair.ego.mask, pair.col.obj, pair.col.mask).any(0)
 
 
 def oracle_held(pair, key, n_send: int) -> jax.Array:
@@ -85,14 +85,13 @@ def held(pair, key, selector: str, budgets, k_max: int, lam: float) -> jax.Array
 
 
 def pair_outcome(pair, inp, key, selector, budgets, tau, opts, k_max, lam, match_kw):
-    """(success, covisible received, covisible, received) of one pair; the keys as
+    """(PairPose, covisible received, covisible, received) of one pair; the keys as
     `pose_eval`: the pair key shares, fold_in(key, 1) seeds RANSAC."""
     recv = held(pair, key, selector, budgets, k_max, lam)
     m = pose_eval.match(pair.ego.m, pair.ego.mask, pair.col.m, recv, tau, **match_kw)
     out = pose_eval.pose_from_match(pair, inp, recv, m, jax.random.fold_in(key, 1), opts)
-    ok = out.ok & (out.t_err < opts.t_thresh) & (jnp.degrees(out.yaw_err) < opts.yaw_thresh_deg)
     cov = covisible(pair)
-    return ok, (recv & cov).sum(), cov.sum(), recv.sum()
+    return out, (recv & cov).sum(), cov.sum(), recv.sum()
 
 
 def rows_for(cfg, splits, run: Path, seed: int, split: str, putatives) -> list[dict]:
@@ -110,7 +109,8 @@ def rows_for(cfg, splits, run: Path, seed: int, split: str, putatives) -> list[d
             one = lambda p, i, k, sel=sel, opts=opts: pair_outcome(  # noqa: E731
                 p, i, k, sel, budgets, tau, opts, cfg.sharing.k_max, cfg.sharing.lam, match_kw
             )
-            ok, cov_recv, cov, recv = jax.jit(jax.vmap(one))(pairs, inp, keys)
+            got, cov_recv, cov, recv = jax.jit(jax.vmap(one))(pairs, inp, keys)
+            ok = pose_success(got.t_err, got.yaw_err, opts.t_thresh, opts.yaw_thresh_deg, got.ok)
             out.append({
                 "seed": seed, "split": split, "putative": putative, "selector": sel,
                 "pairs": int(ok.shape[0]), "success_rate": float(np.mean(ok)),
