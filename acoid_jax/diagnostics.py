@@ -230,14 +230,15 @@ def diagnose(pairs: PairEmbeddings) -> dict[str, float]:
 PLATEAU = 0.005  # node accuracy within which later evaluations count as no better
 
 
-def plateau_step(rows: list[dict]) -> int:
+def plateau_step(rows: list[dict], key: str = "val_node_acc") -> int:
     """Where a learning curve stops improving: the first evaluated step after which no
-    later evaluation beats its validation node accuracy by more than PLATEAU (rows:
-    training-log rows with "step" and "val_node_acc", in step order)."""
-    rows = [r for r in rows if "val_node_acc" in r]
+    later evaluation beats its `key` (validation node accuracy, or e.g.
+    "val_retrieval_auc") by more than PLATEAU (rows: training-log rows with "step" and
+    `key`, in step order)."""
+    rows = [r for r in rows if key in r]
     if not rows:
-        raise ValueError("no evaluated rows (val_node_acc) to find a plateau in")
-    acc = [r["val_node_acc"] for r in rows]
+        raise ValueError(f"no evaluated rows ({key}) to find a plateau in")
+    acc = [r[key] for r in rows]
     for i, a in enumerate(acc):
         if all(b <= a + PLATEAU for b in acc[i + 1 :]):
             return rows[i]["step"]

@@ -15,17 +15,21 @@ as in every experiment), beside the same references; it has no retrieval AUC.
 Every point is measured on the validation run only. Writes
 experiments/results/learning_curve-<tag>.{csv,png} (one row per evaluation and per
 reference) and prints where the curve stops improving (the plateau: the first evaluation
-after which no later one beats it by more than 0.5 points of node accuracy).
+after which no later one beats it by more than 0.5 points of node accuracy; for ours also
+of the retrieval AUC). Ours' run folder (`<work>/runs/curve-<tag>`) keeps a checkpoint
+every 400 steps: the same command goes on from it after a stop, and a larger --steps
+extends a finished curve.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import _common as C
 
-from acoid_jax import baselines, cli, diagnostics, pipeline, training
+from acoid_jax import baselines, checkpoint, cli, diagnostics, pipeline, stepper, training
 from acoid_jax import config as config_lib
 from acoid_jax.baselines import protocol
 
@@ -54,12 +58,38 @@ def baseline_history(name: str, cfg, splits, args) -> list[dict]:
     return res.history
 
 
+def ours_history(cfg, splits, out: Path) -> list[dict]:
+    """Ours' training rows, every one in `out`/metrics.jsonl. A run folder that holds a
+    checkpoint goes on from it if it was trained with the same [model] and [train]
+    settings but for the step counts (a longer --steps extends a finished curve: the lr
+    is constant without train.warmup, so its first steps are the shorter run's); anything
+    else is an error, before anything is written."""
+    resume = (out / training.CHECKPOINT).exists()
+    if resume:
+        _, meta = checkpoint.read(out / training.CHECKPOINT)
+        counts = ("steps", "eval_every", "checkpoint_every")
+        saved = {k: v for k, v in meta["config"]["train"].items() if k not in counts}
+        want = {k: v for k, v in config_lib.to_dict(cfg)["train"].items() if k not in counts}
+        if saved != want:
+            diff = sorted(k for k in want.keys() | saved.keys() if saved.get(k) != want.get(k))
+            raise SystemExit(
+                f"{out} holds a curve trained with other [train] settings ({', '.join(diff)});"
+                " give another --tag or remove the folder"
+            )
+        if want.get("warmup") and meta["config"]["train"]["steps"] != cfg.train.steps:
+            raise SystemExit(f"{out}: with train.warmup the lr schedule depends on --steps")
+        print(f"    going on from {out} (step {meta['step']})")
+    training.train(cfg, splits["train"], splits["val"], out, quiet=True, resume=resume)
+    lines = (out / stepper.METRICS).read_text().splitlines()
+    return [json.loads(line) for line in lines if line.strip()]
+
+
 def curve(cfg, splits, out: Path, args=None) -> tuple[list[dict], dict]:
     """(evaluation rows, {reference title: diagnostics}) of one training run."""
     if args is not None and args.method != "ours":
         history = baseline_history(args.method, cfg, splits, args)
     else:
-        history = training.train(cfg, splits["train"], splits["val"], out, quiet=True).history
+        history = ours_history(cfg, splits, out)
     rows = [r for r in history if "val_node_acc" in r]
     refs = {
         diagnostics.REFERENCE_TITLES[k]: diagnostics.diagnose(
@@ -105,11 +135,18 @@ def main(argv=None) -> int:
             print(f"note: {err}")
         best = max(rows, key=lambda r: r["val_node_acc"])
         plateau = diagnostics.plateau_step(rows)
+        auc = ""
+        if args.method == "ours":
+            top = max(rows, key=lambda r: r["val_retrieval_auc"])
+            auc = (
+                f"; best val AUC {top['val_retrieval_auc']:.4f} at step {top['step']}, "
+                f"AUC plateau from step {diagnostics.plateau_step(rows, 'val_retrieval_auc')}"
+            )
         steps = cfg.train.steps if args.method == "ours" else C.fit_options(args)["steps"]
         print(
             f"[{tag}] {len(splits['train'].run)} training pairs, {steps} steps "
             f"({time.perf_counter() - t0:.0f} s): best val node acc {best['val_node_acc']:.4f} "
-            f"at step {best['step']}, plateau from step {plateau}; references "
+            f"at step {best['step']}, plateau from step {plateau}{auc}; references "
             + ", ".join(f"{k} {v['node_acc']:.4f}" for k, v in refs.items())
             + f"; config {config_lib.to_dict(cfg)['train']}"
         )

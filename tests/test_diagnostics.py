@@ -130,6 +130,15 @@ def test_plateau_step_is_the_first_evaluation_no_later_one_beats():
     assert diagnostics.plateau_step(rows) == 600
     with pytest.raises(ValueError, match="no evaluated rows"):
         diagnostics.plateau_step([{"step": 1, "loss": 0.0}])
+    # any evaluated key: here the AUC keeps rising after node accuracy has levelled
+    for r, auc in zip(rows[1:], (0.6, 0.7, 0.75, 0.77, 0.772, 0.79)):
+        r["val_retrieval_auc"] = auc
+    rows[-1]["val_node_acc"] = 0.70
+    assert diagnostics.plateau_step(rows) == 200
+    assert diagnostics.plateau_step(rows, "val_retrieval_auc") == 600
+    assert diagnostics.plateau_step(rows[:-1], "val_retrieval_auc") == 400
+    with pytest.raises(ValueError, match="val_retrieval_auc"):
+        diagnostics.plateau_step(rows[:1], "val_retrieval_auc")
 
 
 def _loop_ceilings(pairs):

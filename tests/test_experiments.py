@@ -178,6 +178,31 @@ def test_learning_curve_of_a_baseline(work, tmp_path, monkeypatch, capsys):
     assert len(got) == 2 + 2  # two evaluations, two references
 
 
+def test_learning_curve_of_ours_goes_on_from_its_folder(work, tmp_path, monkeypatch, capsys):
+    """Ours' curve evaluates every --eval-every steps; the same command with a larger
+    --steps goes on from the run folder's checkpoint and the CSV holds every evaluation;
+    a curve of other [train] settings under the same tag is an error, nothing written."""
+    def curve(*flags):
+        return call(
+            "learning_curve.py",
+            *("--quick", "--scenarios", "normal-1", "--seconds", "6", "--tag", "lco"),
+            *("--eval-every", "2", *flags, "--work", work, "--out", tmp_path / "r"),
+            monkeypatch=monkeypatch,
+            capsys=capsys,
+        )  # fmt: skip
+
+    curve("--steps", "4")
+    first = rows(tmp_path / "r" / "learning_curve-lco.csv")
+    out = curve("--steps", "6")
+    assert "going on from" in out and "AUC plateau from step" in out
+    got = rows(tmp_path / "r" / "learning_curve-lco.csv")
+    assert [r["step"] for r in got if r["what"] == "model"] == ["2", "4", "6"]
+    assert got[:2] == first[:2]  # the first evaluations are the shorter run's rows
+    with pytest.raises(SystemExit, match=r"other \[train\] settings \(seed\)"):
+        curve("--steps", "8", "--seed", "1")
+    assert len(rows(tmp_path / "r" / "learning_curve-lco.csv")) == len(got)
+
+
 def test_scripts_edit_no_path_and_run_nothing_at_import():
     """Run as `python experiments/x.py`, a script finds `_common` in its own folder (as
     Python puts it on sys.path); importing every one changes no JAX setting."""
