@@ -131,7 +131,7 @@ def test_plateau_step_is_the_first_evaluation_no_later_one_beats():
     with pytest.raises(ValueError, match="no evaluated rows"):
         diagnostics.plateau_step([{"step": 1, "loss": 0.0}])
     # any evaluated key: here the AUC keeps rising after node accuracy has levelled
-    for r, auc in zip(rows[1:], (0.6, 0.7, 0.75, 0.77, 0.772, 0.79)):
+    for r, auc in zip(rows[1:], (0.6, 0.7, 0.75, 0.77, 0.772, 0.79), strict=True):
         r["val_retrieval_auc"] = auc
     rows[-1]["val_node_acc"] = 0.70
     assert diagnostics.plateau_step(rows) == 200

@@ -182,6 +182,7 @@ def test_learning_curve_of_ours_goes_on_from_its_folder(work, tmp_path, monkeypa
     """Ours' curve evaluates every --eval-every steps; the same command with a larger
     --steps goes on from the run folder's checkpoint and the CSV holds every evaluation;
     a curve of other [train] settings under the same tag is an error, nothing written."""
+
     def curve(*flags):
         return call(
             "learning_curve.py",
