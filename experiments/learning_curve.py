@@ -29,7 +29,7 @@ from pathlib import Path
 
 import _common as C
 
-from acoid_jax import baselines, checkpoint, cli, diagnostics, pipeline, stepper, training
+from acoid_jax import baselines, cli, diagnostics, pipeline, run_folders, stepper, training
 from acoid_jax import config as config_lib
 from acoid_jax.baselines import protocol
 
@@ -59,29 +59,23 @@ def baseline_history(name: str, cfg, splits, args) -> list[dict]:
 
 
 def ours_history(cfg, splits, out: Path) -> list[dict]:
-    """Ours' training rows, every one in `out`/metrics.jsonl. A run folder that holds a
-    checkpoint goes on from it if it was trained with the same [model] and [train]
-    settings but for the step counts (a longer --steps extends a finished curve: the lr
-    is constant without train.warmup, so its first steps are the shorter run's); anything
-    else is an error, before anything is written."""
-    resume = (out / training.CHECKPOINT).exists()
+    """Ours' training rows, every one in `out`/metrics.jsonl. The folder is a run folder
+    of ours as every experiment keeps them (`run_folders`): one that holds a shorter or
+    stopped run of the same settings and data goes on from its checkpoint (so a larger
+    --steps extends a finished curve), a finished one is only read, and one of other
+    settings or data is an error before anything is written."""
+    train, resume = splits["train"], (out / training.CHECKPOINT).exists()
     if resume:
-        _, meta = checkpoint.read(out / training.CHECKPOINT)
-        counts = ("steps", "eval_every", "checkpoint_every")
-        saved = {k: v for k, v in meta["config"]["train"].items() if k not in counts}
-        want = {k: v for k, v in config_lib.to_dict(cfg)["train"].items() if k not in counts}
-        if saved != want:
-            diff = sorted(k for k in want.keys() | saved.keys() if saved.get(k) != want.get(k))
-            raise SystemExit(
-                f"{out} holds a curve trained with other [train] settings ({', '.join(diff)});"
-                " give another --tag or remove the folder"
-            )
-        if want.get("warmup") and meta["config"]["train"]["steps"] != cfg.train.steps:
-            raise SystemExit(f"{out}: with train.warmup the lr schedule depends on --steps")
-        print(f"    going on from {out} (step {meta['step']})")
-    training.train(cfg, splits["train"], splits["val"], out, quiet=True, resume=resume)
+        step = run_folders.ours_resume_step(out, cfg, train)
+        why = run_folders.ours_status(out, cfg, train)
+        if step is None and why:
+            raise SystemExit(f"{why}: give another --tag or remove the folder")
+        print(f"    going on from {out}" + (f" (step {step})" if step else " (finished)"))
+    meta = run_folders.data_id(train)
+    training.train(cfg, train, splits["val"], out, quiet=True, resume=resume, meta=meta)
     lines = (out / stepper.METRICS).read_text().splitlines()
-    return [json.loads(line) for line in lines if line.strip()]
+    rows = [json.loads(line) for line in lines if line.strip()]
+    return [r for r in rows if r["step"] <= cfg.train.steps]  # a longer run read shorter
 
 
 def curve(cfg, splits, out: Path, args=None) -> tuple[list[dict], dict]:

@@ -199,7 +199,7 @@ def test_learning_curve_of_ours_goes_on_from_its_folder(work, tmp_path, monkeypa
     got = rows(tmp_path / "r" / "learning_curve-lco.csv")
     assert [r["step"] for r in got if r["what"] == "model"] == ["2", "4", "6"]
     assert got[:2] == first[:2]  # the first evaluations are the shorter run's rows
-    with pytest.raises(SystemExit, match=r"other \[train\] settings \(seed\)"):
+    with pytest.raises(SystemExit, match=r"another config \(train.seed"):
         curve("--steps", "8", "--seed", "1")
     assert len(rows(tmp_path / "r" / "learning_curve-lco.csv")) == len(got)
 
