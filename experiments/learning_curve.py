@@ -64,15 +64,14 @@ def ours_history(cfg, splits, out: Path) -> list[dict]:
     stopped run of the same settings and data goes on from its checkpoint (so a larger
     --steps extends a finished curve), a finished one is only read, and one of other
     settings or data is an error before anything is written."""
-    train, resume = splits["train"], (out / training.CHECKPOINT).exists()
-    if resume:
+    train = splits["train"]
+    if (out / training.CHECKPOINT).exists():
         step = run_folders.ours_resume_step(out, cfg, train)
         why = run_folders.ours_status(out, cfg, train)
-        if step is None and why:
+        if step is None and why:  # pipeline.fit would train over it: a curve is kept
             raise SystemExit(f"{why}: give another --tag or remove the folder")
         print(f"    going on from {out}" + (f" (step {step})" if step else " (finished)"))
-    meta = run_folders.data_id(train)
-    training.train(cfg, train, splits["val"], out, quiet=True, resume=resume, meta=meta)
+    pipeline.fit("ours", cfg, splits, seed=cfg.train.seed, out=out)
     lines = (out / stepper.METRICS).read_text().splitlines()
     rows = [json.loads(line) for line in lines if line.strip()]
     return [r for r in rows if r["step"] <= cfg.train.steps]  # a longer run read shorter
