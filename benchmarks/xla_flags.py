@@ -88,7 +88,7 @@ def env_with(flags: str) -> dict[str, str]:
 
 
 def run_setting(flags: str, batch: int, min_time: float) -> dict:
-    """One round of alternating.py under `flags`: its round and summary, or the error."""
+    """One round of alternating.py under `flags`: its peak, rates and fractions, or the error."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "round.json"
         cmd = [sys.executable, str(ROOT / "benchmarks" / "alternating.py"), "--rounds", "1",
@@ -121,7 +121,8 @@ def summarise(rounds: list[dict[str, dict]], names: list[str]) -> dict:
     for name in names:
         ok = [r for r in rounds if "failed" not in r[name] and "failed" not in r["default"]]
         if not ok:
-            out[name] = {"failed": rounds[-1][name].get("failed") if rounds else "no rounds"}
+            last = rounds[-1][name] if rounds else {"failed": ["no rounds"]}
+            out[name] = {"failed": last.get("failed") or ["the default failed"]}
             continue
         cell = {}
         for key in ("peak", "embed_per_s", "embed_frac_peak", "train_per_s", "train_frac_peak"):
