@@ -174,8 +174,13 @@ def describe(cfg: config_lib.Config, args) -> str:
     vals = [f"{k}={d[k.split('.')[0]][k.split('.')[1]]}" for k in SIZES]
     fit = fit_options(args)
     runs = len(cfg.data.train_seeds)
+    built = getattr(args, "data", "") or ""
+    # A built dataset keeps the runs it was made from: sim.seconds and train runs
+    # describe only the scenarios this command simulates.
+    where = [f"built datasets {built} (sim.seconds and train runs: simulated scenarios only)"]
     return ", ".join(
         [*vals, f"train runs={runs}", f"baseline steps={fit['steps']}, lr={fit['lr']}"]
+        + (where if built else [])
     )
 
 

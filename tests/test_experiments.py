@@ -256,6 +256,20 @@ def test_sizes_are_config_values(tmp_path):
         C.scenario_config("crowd", bad, logs=tmp_path, cache=tmp_path)
 
 
+def test_sizes_name_the_built_datasets(tmp_path):
+    """A note's sizes say which scenarios came from built datasets, whose runs are not
+    the simulated sim.seconds and train runs."""
+    C = _common()
+    p = C.experiment_parser("x")
+    C.add_datasets_flag(p)
+    plain = C.parse(p, [])
+    cfg = C.scenario_config("crowd", plain, logs=tmp_path, cache=tmp_path)
+    assert "built datasets" not in C.describe(cfg, plain)
+    built = C.parse(p, ["--data", "crowd=data/cache/crowd-x"])
+    text = C.describe(cfg, built)
+    assert "built datasets crowd=data/cache/crowd-x" in text and "train runs=" in text
+
+
 def test_welch_against_known_values():
     """Student t's two-sided p at the textbook 5 % points; Welch on a hand-made case."""
     C = _common()
