@@ -177,10 +177,9 @@ def describe(cfg: config_lib.Config, args) -> str:
     built = getattr(args, "data", "") or ""
     # A built dataset keeps the runs it was made from: sim.seconds and train runs
     # describe only the scenarios this command simulates.
-    where = [f"built datasets {built} (sim.seconds and train runs: simulated scenarios only)"]
+    where = [f"built datasets {built} (sim.seconds, train runs: simulated ones only)"] * bool(built)
     return ", ".join(
-        [*vals, f"train runs={runs}", f"baseline steps={fit['steps']}, lr={fit['lr']}"]
-        + (where if built else [])
+        [*vals, f"train runs={runs}", f"baseline steps={fit['steps']}, lr={fit['lr']}", *where]
     )
 
 
