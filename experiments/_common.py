@@ -177,7 +177,7 @@ def describe(cfg: config_lib.Config, args) -> str:
     built = getattr(args, "data", "") or ""
     # A built dataset keeps the runs it was made from: sim.seconds and train runs
     # describe only the scenarios this command simulates.
-    where = [f"built datasets {built} (sim.seconds, train runs: simulated ones only)"] * bool(built)
+    where = [f"built datasets {built} (sim.seconds, train runs: simulated only)"] if built else []
     return ", ".join(
         [*vals, f"train runs={runs}", f"baseline steps={fit['steps']}, lr={fit['lr']}", *where]
     )
