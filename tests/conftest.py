@@ -7,12 +7,25 @@ reused by every later test that builds the same one (in this process, a worker o
 subprocess the test starts). The suite runs on pytest-xdist workers (`-n auto`, one file
 per worker): the folder is named in the environment before the workers start, so they
 share it.
+
+The suite compiles hundreds of programs and runs each on a few tiny arrays, so XLA's
+LLVM optimisation costs far more here than it saves: the backend compiles at
+optimisation level 0 (`TEST_XLA_FLAGS`, set before any backend starts, so workers and
+subprocesses compile the same way; a test that sets its own XLA_FLAGS for a
+subprocess starts from $ACOID_TEST_XLA_FLAGS). That changes how fast the compiled
+code runs, not what it computes: XLA's CPU backend does no fast-math at any level.
+The benchmarks, the training command and the experiments keep XLA's defaults.
 """
 
 import os
 import tempfile
 
-import jax
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+os.environ["ACOID_TEST_XLA_FLAGS"] = TEST_XLA_FLAGS
+if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):  # xdist workers inherit it
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads it once, when it starts)
 
 _CACHE = os.environ.get("ACOID_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="acoid-jax-cache-")
 os.environ["ACOID_TEST_JAX_CACHE"] = _CACHE  # inherited by the xdist workers

@@ -151,8 +151,14 @@ def test_gradient_of_a_cut_batch_is_the_full_grid_gradient(mixed):
     g_cut, out_cut = grad(params, buckets.cut_pair(pairs, 10))
     np.testing.assert_allclose(float(out_cut.loss), float(out_full.loss), rtol=1e-5)
     assert int(out_cut.hits) == int(out_full.hits) and int(out_cut.count) == int(out_full.count)
+    # Relative to the largest entry: the two grids sum their cells in different orders,
+    # and these gradients are sums with cancellation (terms ~100x the result), so the
+    # same values move by up to ~3e-4 of the largest entry between the two programs at
+    # XLA's optimisation level 0 (tests/conftest.py), ~3e-7 at its default. A padded cell
+    # that leaked into the sums would move them by O(1).
+    scale = max(float(np.max(np.abs(a))) for a in jax.tree.leaves(g_full))
     for a, b in zip(jax.tree.leaves(g_full), jax.tree.leaves(g_cut), strict=True):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-3 * scale)
 
 
 def test_bucketed_training_compiles_once_per_capacity(mixed, tmp_path):

@@ -41,9 +41,9 @@ def _env(devices: int | None, cache) -> dict:
     --host-devices decides)."""
     env = dict(os.environ)
     env.update(JAX_PLATFORMS="cpu", ACOID_JAX_CACHE=str(cache))
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("ACOID_TEST_XLA_FLAGS", "")  # conftest's, nothing else
     if devices is not None:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     return env
 
 

@@ -36,7 +36,9 @@ def test_variants_agree_with_the_library(case):
     target = jnp.asarray(np.random.default_rng(6).standard_normal((3, P.T, P.O, CFG.width)))
     g_ref = P._loss(lambda p, x: model.embed(p, x, CFG))(params, g, target)
     g_pack = P._loss(lambda p, x: P.packed_embed(p, x, CFG, most))(params, g, target)
-    assert P._max_diff(g_ref, g_pack) < 1e-5
+    # relative to the largest entry; 2e-7 at XLA's default optimisation level, 4e-5 at
+    # the suite's level 0 (tests/conftest.py), where the two layouts sum in other orders
+    assert P._max_diff(g_ref, g_pack) < 2e-4
 
 
 def test_a_capacity_below_the_valid_count_drops_nodes(case):

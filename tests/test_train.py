@@ -217,9 +217,8 @@ SHARDED = textwrap.dedent(
 
 
 def test_sharded_step_equals_single_device():
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
-    )
+    flags = f"{os.environ.get('ACOID_TEST_XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     out = subprocess.run(
         [sys.executable, "-c", SHARDED, *TINY], capture_output=True, text=True, timeout=300, env=env
     )
