@@ -12,9 +12,11 @@ The suite compiles hundreds of programs and runs each on a few tiny arrays, so X
 LLVM optimisation costs far more here than it saves: the backend compiles at
 optimisation level 0 (`TEST_XLA_FLAGS`, set before any backend starts, so workers and
 subprocesses compile the same way; a test that sets its own XLA_FLAGS for a
-subprocess starts from $ACOID_TEST_XLA_FLAGS). That changes how fast the compiled
-code runs, not what it computes: XLA's CPU backend does no fast-math at any level.
-The benchmarks, the training command and the experiments keep XLA's defaults.
+subprocess starts from $ACOID_TEST_XLA_FLAGS). The code runs about 2x slower, which
+tiny arrays do not notice, and some sums are taken in another order, which moves
+results by float rounding only (XLA's CPU backend does no fast-math at any level;
+docs/testing.md has the two tolerances this touched). The benchmarks, the training
+command and the experiments keep XLA's defaults.
 """
 
 import os
