@@ -36,7 +36,5 @@ os.environ["ACOID_TEST_JAX_CACHE"] = _CACHE  # inherited by the xdist workers
 # machine would hide compile time that a fresh CI machine pays.
 os.environ.setdefault("ACOID_JAX_CACHE", _CACHE)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-# Every program, however quick to compile: at level 0 most of the suite's compiles take
-# under the 0.5 s that was the bar here before, and a hit still saves its compile.
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -107,6 +107,7 @@ def test_figures_quick(tmp_path):
     }
 
 
+@pytest.mark.slow  # a settings study's smoke test: docs/testing.md
 def test_val_study_smoke(work, tmp_path, monkeypatch, capsys):
     """Variants are scored on the validation run, one row per variant and seed."""
     common = ("--quick", "--scenario", "normal-1", "--seeds", "0", "--seconds", "6")
@@ -484,6 +485,7 @@ def test_pose_noise_smoke(work, tmp_path, monkeypatch, capsys):
     assert "simulating" not in printed and rows(tmp_path / "r" / "pose_noise-quick.csv") == got
 
 
+@pytest.mark.slow  # a settings study's smoke test: docs/testing.md
 def test_pose_ransac_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
     """RANSAC's settings scored on the validation run with Table I's finished model: one
     row per setting, ours and random sharing; a run folder that is not there stops it."""
@@ -503,6 +505,7 @@ def test_pose_ransac_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
              monkeypatch=monkeypatch, capsys=capsys)  # fmt: skip
 
 
+@pytest.mark.slow  # a settings study's smoke test: docs/testing.md
 def test_pose_bound_smoke(work, table1_quick, tmp_path, monkeypatch, capsys):
     """Ours, random sharing, the covisible-first oracle and every node shared, with Table
     I's finished model: the three selectors send as many nodes, the oracle receives at
