@@ -16,7 +16,6 @@ after one step against the library's). Results: benchmarks/results/chunk_schedul
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -32,7 +31,7 @@ import numpy as np
 from acoid_jax import model, optim, training
 from acoid_jax import stepper as stepper_lib
 from acoid_jax.config import TrainConfig
-from benchmarks import machine_info
+from benchmarks import machine_info, write_json
 from benchmarks.embed_throughput import SIZES, F, _timeit
 from benchmarks.train_throughput import pairs_batch
 
@@ -141,9 +140,7 @@ def main(argv=None) -> int:
     doc = {**info, "compile_s": compile_s, "max_param_diff": diff, "rates": rates,
            "summary": summary}  # fmt: skip
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {write_json(out.name, doc, out.parent)}")
     return 0
 
 
